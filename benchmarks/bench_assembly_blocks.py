@@ -7,7 +7,8 @@
 * One AMPC solve (7-DoF FR3 rigid-chain model with the contact model, iLQR) per second for
   horizons 20..50, plus its compile time.
 
-Usage: ``python benchmarks/bench_assembly_blocks.py [--quick] [--ampc]``. ``--quick`` runs the
+Usage: ``python benchmarks/bench_assembly_blocks.py [--quick] [--ampc] [--sections ddvfa,gmm,ampc]
+[--ddvfa-sizes ...] [--gmm-sizes ...] [--gmm-ks ...] [--baseline-max N]``. ``--quick`` runs the
 small sizes (CPU, < 1 min); AMPC is skipped in quick mode unless ``--ampc`` (its XLA compile
 alone takes minutes on a loaded 2-core CPU). Runs unchanged on a GPU.
 """
@@ -20,19 +21,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from timing import best_time
 
 from cmpjax.learn import art
 from cmpjax.learn import gmm as gmm_lib
-
-
-def _timeit(fn, *args, repeat=3):
-    jax.block_until_ready(fn(*args))  # warm-up / compile
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _numpy_ddvfa(X, rho_lb, rho_ub, alpha, beta, gamma, gamma_ref, max_nodes, max_cats):
@@ -88,9 +80,9 @@ def bench_ddvfa(sizes, baseline_max):
         X = np.clip(centers[rng.integers(0, 6, n)] + 0.03 * rng.normal(size=(n, d)), 0, 1).astype(np.float32)
         Xj = jax.device_put(X)
         s0 = art.init(p)
-        t_learn = _timeit(learn, s0, Xj, repeat=2)
+        t_learn = best_time(lambda: learn(s0, Xj), reps=1 if n >= 100_000 else 2)
         state, (labels, _) = learn(s0, Xj)
-        t_cls = _timeit(classify, state, Xj)
+        t_cls = best_time(lambda: classify(state, Xj), reps=3)
         row = {"n": n, "learn_s": t_learn, "learn_samples_per_s": n / t_learn,
                "classify_s": t_cls, "classify_samples_per_s": n / t_cls, "n_nodes": int(state.n_nodes)}
         if n <= baseline_max:
@@ -116,7 +108,7 @@ def bench_gmm(ns, ks, baseline_max):
             Xj = jax.device_put(X)
             key = jax.random.PRNGKey(0)
             fit = lambda X: gmm_lib.fit(key, X, k, max_iter=100, tol=1e-3, reg=1e-6)  # noqa: E731
-            t = _timeit(fit, Xj, repeat=1)
+            t = best_time(lambda: fit(Xj), reps=1)
             _, info = fit(Xj)
             row = {"n": n, "k": k, "dim": D, "em_s": t, "em_iters": int(info.n_iter),
                    "em_s_per_iter": t / max(int(info.n_iter), 1), "mean_loglik": float(info.log_likelihood)}
@@ -173,7 +165,7 @@ def bench_ampc(horizons):
         t0 = time.perf_counter()
         jax.block_until_ready(tick(state, q, jnp.zeros(n)))
         t_compile = time.perf_counter() - t0
-        t = _timeit(tick, state, q, jnp.zeros(n), repeat=5)
+        t = best_time(lambda: tick(state, q, jnp.zeros(n)), reps=5)
         out.append({"horizon": H, "ilqr_iters": params.solver.max_iter, "solve_s": t, "solves_per_s": 1.0 / t,
                     "compile_s": t_compile})
     return out
@@ -183,20 +175,32 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes for a CPU run (< 1 min)")
     ap.add_argument("--ampc", action="store_true", help="include AMPC in --quick mode")
+    ap.add_argument("--sections", default=None, help="comma list of ddvfa,gmm,ampc (default all; quick: no ampc)")
+    ap.add_argument("--ddvfa-sizes", default=None, help="stream sizes (default 1e3..1e6; quick 1e3,1e4)")
+    ap.add_argument("--gmm-sizes", default=None, help="EM sample counts (default 1e4..1e6; quick 1e4)")
+    ap.add_argument("--gmm-ks", default=None, help="component counts (default 2,4,8; quick 2,4)")
+    ap.add_argument("--baseline-max", type=int, default=None,
+                    help="largest size that also runs the NumPy / scikit-learn baseline (default 1e5 ART, 1e6 EM)")
     args = ap.parse_args()
+    ints = lambda s, d: [int(float(v)) for v in s.split(",")] if s else d  # noqa: E731
+    q = args.quick
+    if args.sections:
+        sections = args.sections.split(",")
+    else:
+        sections = ["ddvfa", "gmm"] + (["ampc"] if args.ampc or not q else [])
     dev = jax.devices()[0]
     res = {"benchmark": "assembly_blocks", "device": getattr(dev, "device_kind", str(dev)),
            "platform": dev.platform, "backend": jax.default_backend(), "jax": jax.__version__,
-           "quick": args.quick}
-    if args.quick:
-        res["ddvfa"] = bench_ddvfa([1_000, 10_000], baseline_max=10_000)
-        res["gmm"] = bench_gmm([10_000], [2, 4], baseline_max=10_000)
-        if args.ampc:
-            res["ampc"] = bench_ampc([20])
-    else:
-        res["ddvfa"] = bench_ddvfa([1_000, 10_000, 100_000, 1_000_000], baseline_max=100_000)
-        res["gmm"] = bench_gmm([10_000, 100_000, 1_000_000], [2, 4, 8], baseline_max=1_000_000)
-        res["ampc"] = bench_ampc([20, 50])
+           "quick": q}
+    if "ddvfa" in sections:
+        sizes = ints(args.ddvfa_sizes, [1_000, 10_000] if q else [1_000, 10_000, 100_000, 1_000_000])
+        res["ddvfa"] = bench_ddvfa(sizes, baseline_max=args.baseline_max or (10_000 if q else 100_000))
+    if "gmm" in sections:
+        res["gmm"] = bench_gmm(ints(args.gmm_sizes, [10_000] if q else [10_000, 100_000, 1_000_000]),
+                               ints(args.gmm_ks, [2, 4] if q else [2, 4, 8]),
+                               baseline_max=args.baseline_max or (10_000 if q else 1_000_000))
+    if "ampc" in sections:
+        res["ampc"] = bench_ampc([20] if q else [20, 50])
     print(json.dumps(res, indent=1))
 
 

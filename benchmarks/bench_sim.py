@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -90,11 +91,13 @@ def control_ticks_per_s(backend, task, B, ticks) -> float:
                           impedance_params=imp.impedance_params(task.robot_info, control_dt=task.control_dt),
                           duration_s=duration, log_every=ticks_per_policy)
 
+    t = time.perf_counter()
     jax.block_until_ready(go())          # warm-up (compiles for these shapes)
+    first = time.perf_counter() - t
     t = time.perf_counter()
     jax.block_until_ready(go())
     n_ticks = int(round(duration / task.control_dt))
-    return B * n_ticks / (time.perf_counter() - t)
+    return B * n_ticks / (time.perf_counter() - t), first
 
 
 def main():
@@ -126,10 +129,13 @@ def main():
                 else:
                     loop = loop_ticks
                 sps = physics_steps_per_s(be, task, B, max(2, min(phys_ticks, loop)))
-                tps = control_ticks_per_s(be, task, B, loop)
-                out["results"].append(dict(scene=name, backend=kind, batch=B, physics_steps_per_s=sps,
-                                           control_ticks_per_s=tps, ratio_physics_vs_baseline=sps / base,
-                                           substeps=task.physics_substeps, control_dt=task.control_dt))
+                tps, first = control_ticks_per_s(be, task, B, loop)
+                row = dict(scene=name, backend=kind, batch=B, physics_steps_per_s=sps,
+                           control_ticks_per_s=tps, ratio_physics_vs_baseline=sps / base,
+                           closed_loop_first_call_s=first, substeps=task.physics_substeps,
+                           control_dt=task.control_dt)
+                out["results"].append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)   # progress (survives a time limit)
             be.close()
     print(json.dumps(out, indent=1))
 

@@ -30,6 +30,15 @@ def test_matrix_functions_match_scipy(x64, rng):
     np.testing.assert_allclose(spd.expm(H), np.stack([sl.expm(h) for h in H]), rtol=1e-12, atol=1e-12)
 
 
+def test_chunked_eigh_path_matches_scipy(x64, rng, monkeypatch):
+    """Batches above the chunk size (GPU solver limit) go through lax.map chunks, with padding."""
+    monkeypatch.setattr(spd, "_EIGH_CHUNK", 4)
+    S = _rand_spd(rng, 10).reshape(2, 5, 3, 3)            # 10 matrices -> 3 chunks, 2 padded
+    np.testing.assert_allclose(spd.sqrtm(S), np.stack([sl.sqrtm(s) for s in S.reshape(-1, 3, 3)]).reshape(S.shape), atol=1e-12)
+    S[1, 4] = -np.eye(3)
+    np.testing.assert_array_equal(spd.is_spd(S), np.arange(10).reshape(2, 5) != 9)
+
+
 def test_exp_log_at_match_scipy(x64, rng):
     """Independent closed forms Exp_B(U) = B expm(B^-1 U), Log_B(K) = B logm(B^-1 K) (non-symmetric scipy)."""
     B, K = _rand_spd(rng, 8), _rand_spd(rng, 8)

@@ -47,6 +47,31 @@ def _sym(name: str, S) -> jnp.ndarray:
     return 0.5 * (S + _t(S))
 
 
+# cuSolver's batched Jacobi eigh (used by XLA for small matrices on GPU) fails with
+# "invalid value" for very large batches; bigger batches are solved in chunks of this size.
+_EIGH_CHUNK = 1 << 16
+
+
+def _eigh(S: jnp.ndarray):
+    """``jnp.linalg.eigh`` of ``(..., 3, 3)`` symmetric matrices, in chunks of ``_EIGH_CHUNK``.
+
+    Same result as one call (eigh is independent per matrix); the chunking bounds the batch
+    that reaches the GPU solver. Returns eigenvalues ``(..., 3)`` ascending, eigenvectors ``(..., 3, 3)``.
+    """
+    batch = S.shape[:-2]
+    n = 1
+    for b in batch:
+        n *= b
+    if n <= _EIGH_CHUNK:
+        return jnp.linalg.eigh(S)
+    n_chunks = -(-n // _EIGH_CHUNK)
+    flat = S.reshape((n, 3, 3))
+    pad = jnp.broadcast_to(jnp.eye(3, dtype=S.dtype), (n_chunks * _EIGH_CHUNK - n, 3, 3))
+    chunks = jnp.concatenate([flat, pad]).reshape((n_chunks, _EIGH_CHUNK, 3, 3))
+    w, V = jax.lax.map(jnp.linalg.eigh, chunks)
+    return w.reshape((-1, 3))[:n].reshape(batch + (3,)), V.reshape((-1, 3, 3))[:n].reshape(batch + (3, 3))
+
+
 def _reconstruct(V: jnp.ndarray, fw: jnp.ndarray) -> jnp.ndarray:
     return (V * fw[..., None, :]) @ _t(V)
 
@@ -60,13 +85,13 @@ def _spectral(f: Callable, dd: Callable) -> Callable:
 
     @jax.custom_jvp
     def fn(S):
-        w, V = jnp.linalg.eigh(S)
+        w, V = _eigh(S)
         return _reconstruct(V, f(w))
 
     @fn.defjvp
     def fn_jvp(primals, tangents):
         (S,), (dS,) = primals, tangents
-        w, V = jnp.linalg.eigh(S)
+        w, V = _eigh(S)
         F = dd(w[..., :, None], w[..., None, :])
         dT = _t(V) @ (0.5 * (dS + _t(dS))) @ V
         return _reconstruct(V, f(w)), V @ (F * dT) @ _t(V)
@@ -219,7 +244,7 @@ def is_spd(K, eig_min: float = 0.0, sym_tol: float = 1e-5) -> jnp.ndarray:
     Kf = jnp.where(finite[..., None, None], K, jnp.eye(3, dtype=K.dtype))
     scale = jnp.maximum(1.0, jnp.max(jnp.abs(Kf), axis=(-2, -1)))
     sym = jnp.max(jnp.abs(Kf - _t(Kf)), axis=(-2, -1)) <= sym_tol * scale
-    lam_min = jnp.linalg.eigvalsh(0.5 * (Kf + _t(Kf)))[..., 0]
+    lam_min = _eigh(0.5 * (Kf + _t(Kf)))[0][..., 0]
     return finite & sym & (lam_min > eig_min)
 
 
