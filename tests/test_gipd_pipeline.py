@@ -79,3 +79,28 @@ def test_tour_notebook_runs(run_dir):
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "unit q: True | SPD K: True | unit n: True" in text
     assert "success:" in text
+
+
+def test_sweep_cli_over_trained_run(run_dir):
+    """experiments/sweep.py on the tiny run: 2 mass cells x 1 seed x 2 trials for GIPD and the
+    expert, then --resume reuses both batches; outputs are well-formed and counted right."""
+    from cmpjax.methods.gipd import sweep
+
+    cfg_dir = ROOT / "configs" / "sweep"
+    args = [f"run={run_dir}", "grid.object_mass_scale=[1,5]", "methods=[gipd,expert]", "seeds=[0]", "trials=2"]
+    d = Path(sweep.main(args, config_dir=cfg_dir))
+    assert d.parent == run_dir / "sweeps"
+    for name in ("sweep.md", "sweep.json", "sweep.png", "sweep_config.yaml", "stages.json", "log.txt"):
+        assert (d / name).is_file(), name
+    res = json.loads((d / "sweep.json").read_text())
+    assert [c["object_mass_scale"] for c in res["cells"]] == [1, 5]
+    assert len(res["rows"]) == 4 and all(r["n"] == 2 and 0 <= r["k"] <= 2 for r in res["rows"])
+    assert res["trials_total"] == 8
+    out = res["outcomes"]["expert_nominal"]
+    assert sum(map(sum, out["success"][0])) == next(r["k"] for r in res["rows"]
+                                                      if r["method"] == "expert" and r["object_mass_scale"] == 1)
+    assert len(re.findall(r"\d/2 \[\d\.\d\d, \d\.\d\d\]", (d / "sweep.md").read_text())) == 4
+    sweep.main(["--resume", str(d), f"run={run_dir}"], config_dir=cfg_dir)
+    assert (d / "log.txt").read_text().count("[resume]") == 2
+    with pytest.raises(ValueError, match="unknown config key .grid.mass."):
+        sweep.main([f"run={run_dir}", "grid.mass=[1]"], config_dir=cfg_dir)

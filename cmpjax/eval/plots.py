@@ -1,4 +1,4 @@
-"""Figures: a GIPD Fig. 4-style view of one closed-loop rollout.
+"""Figures: a GIPD Fig. 4-style view of one closed-loop rollout; success against swept variables.
 
 The figure shows the executed TCP path with tool frames, stiffness ellipsoids (principal axes of
 ``K``, scaled by compliance ``1/k``), the interaction direction ``n`` and the opposing force along
@@ -6,6 +6,8 @@ it while admittance is active (gate on), plus time series of the projected force
 correction ``rho`` and the timing predictions ``A``, ``Z``.
 """
 from __future__ import annotations
+
+import io
 
 import matplotlib
 
@@ -71,8 +73,38 @@ def gip_rollout_figure(eps, index: int, path: str, title: str = "GIPD rollout", 
     ax4.set_xlabel("t [s]")
     ax4.legend(fontsize=7)
     fig.tight_layout()
-    import io
+    save_png(fig, path, dpi=110)
+
+
+def save_png(fig, path: str, dpi: int = 110) -> None:
+    """Write ``fig`` as PNG atomically (an interrupted run never leaves a truncated file); closes it."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def sweep_figure(rows, variables, path: str, title: str) -> None:
+    """One panel per swept variable: success rate per method pooled over the other variables, with
+    95% Wilson intervals as error bars (rows of :func:`cmpjax.eval.sweep.summarize`). PNG at ``path``."""
+    from cmpjax.eval.metrics import wilson_interval
+    from cmpjax.eval.sweep import marginal
+
+    fig, axes = plt.subplots(1, len(variables), figsize=(4.2 * len(variables), 3.4), squeeze=False)
+    for ax, var in zip(axes[0], variables):
+        for m, pts in marginal(rows, var).items():
+            numeric = all(isinstance(v, (int, float)) for v, _, _ in pts)
+            x = np.array([float(v) for v, _, _ in pts]) if numeric else np.arange(len(pts))
+            rate = np.array([k / n for _, k, n in pts])
+            ci = np.array([wilson_interval(k, n) for _, k, n in pts], dtype=float)
+            ax.errorbar(x, rate, yerr=[rate - ci[:, 0], ci[:, 1] - rate], marker="o", capsize=3, label=m)
+            if not numeric:
+                ax.set_xticks(x, [str(v) for v, _, _ in pts])
+        ax.set_xlabel(var)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    save_png(fig, path, dpi=120)

@@ -100,3 +100,15 @@ class Stages:
         self.done[name] = _to_jsonable(result)
         atomic_write_json(self.path, self.done)
         return self.done[name]
+
+
+class Tee:
+    """A log function: print a line to stdout (flushed) and append it to ``path``."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = path
+
+    def __call__(self, msg: str) -> None:
+        print(msg, flush=True)
+        with open(self.path, "a") as f:
+            f.write(msg + "\n")

@@ -23,18 +23,6 @@ from cmpjax.methods.gipd.defaults import DEFAULTS
 TASKS = ("boxflip", "mcb", "lego")
 
 
-class _Tee:
-    """Print to stdout and append to the run's log file."""
-
-    def __init__(self, path: str):
-        self.path = path
-
-    def __call__(self, msg: str) -> None:
-        print(msg, flush=True)
-        with open(self.path, "a") as f:
-            f.write(msg + "\n")
-
-
 def resolve_preset(name_or_path: str, config_dir: Path, task: str) -> Path:
     """``default``/``full`` name a preset in ``config_dir`` (task-specific file first)."""
     p = Path(name_or_path)
@@ -79,7 +67,7 @@ def main(task: str, argv: list[str] | None = None, config_dir: str | os.PathLike
     else:
         run_dir = runs.new_run_dir(args.out, name)
         runs.atomic_write_text(os.path.join(run_dir, "config.yaml"), config_io.dump_yaml(cfg))
-    log = _Tee(os.path.join(run_dir, "log.txt"))
+    log = runs.Tee(os.path.join(run_dir, "log.txt"))
     log(f"[gipd] task={task} preset={preset.name} run={run_dir}")
     from cmpjax.methods.gipd import pipeline  # heavy imports after argument errors are reported
 

@@ -38,7 +38,7 @@ from cmpjax.methods.gipd import labels as glabels
 from cmpjax.methods.gipd import policy as gpolicy
 from cmpjax.methods.gipd.episodes import LOG_EVERY, Episodes, from_rollout
 from cmpjax.primitives import gip
-from cmpjax.sim import backends, experts, rollout
+from cmpjax.sim import backends, experts, rollout, sharding
 from cmpjax.sim.tasks import get_task
 
 # Table I: which axis carries the correction, and the executor's mode for it.
@@ -48,9 +48,12 @@ CHALLENGING = {"boxflip": "heavy", "mcb": "low_friction", "lego": "diagonal"}
 
 
 class Context:
-    """Static objects of one run: task, backends, controller and executor parameters, keys."""
+    """Static objects of one run: task, backends, controller and executor parameters, keys.
 
-    def __init__(self, cfg: dict, run_dir: str, log: Callable[[str], None]):
+    ``mesh`` (``cmpjax.sim.sharding.world_mesh()``, mjx backend only) spreads every rollout's
+    worlds over the mesh's devices; batches must then divide over them."""
+
+    def __init__(self, cfg: dict, run_dir: str, log: Callable[[str], None], mesh=None):
         self.cfg, self.run_dir, self.log = cfg, run_dir, log
         self.task = get_task(cfg["task"])
         self.data_dir = os.path.join(run_dir, "data")
@@ -66,6 +69,9 @@ class Context:
         self._backends: dict = {}
         kind = backends.default_kind() if cfg["backend"] == "auto" else cfg["backend"]
         self.backend_kind = kind
+        if mesh is not None and kind != "mjx":
+            raise ValueError(f"sharding worlds over devices needs the mjx backend, got backend {kind!r}")
+        self.mesh = mesh
         self.device = jax.devices()[0].device_kind
 
     def key_for(self, name: str) -> jax.Array:
@@ -73,7 +79,7 @@ class Context:
 
     def backend(self, condition: str):
         if condition not in self._backends:
-            kw = {"n_threads": int(self.cfg["n_threads"])} if self.backend_kind == "mujoco" else {}
+            kw = {"n_threads": int(self.cfg["n_threads"])} if self.backend_kind == "mujoco" else {"mesh": self.mesh}
             self._backends[condition] = backends.make_backend(self.backend_kind, self.task, condition, **kw)
         return self._backends[condition]
 
@@ -85,10 +91,11 @@ class Context:
         """One batched closed-loop rollout -> :class:`Episodes` (log at 50 Hz)."""
         B = int(physics.qpos0.shape[0])
         t0 = time.time()
+        es0 = _batched(self.exec_init(), B) if executor_state0 is None else executor_state0
+        physics, policy_state0, es0 = sharding.shard_worlds((physics, policy_state0, es0), self.mesh, B)
         res = rollout.rollout(self.backend(condition), self.task, physics, policy_fn,
                               executor_fn or self.executor_fn, key=self.key_for(label),
-                              impedance_params=self.imp, policy_state0=policy_state0,
-                              executor_state0=_batched(self.exec_init(), B) if executor_state0 is None else executor_state0,
+                              impedance_params=self.imp, policy_state0=policy_state0, executor_state0=es0,
                               states_batched=True, log_every=LOG_EVERY, duration_s=self.cfg["episode_s"])
         eps = from_rollout(res, LOG_EVERY * self.task.control_dt, self.ticks // LOG_EVERY)
         self.log(f"  [{label}] {B} worlds x {eps.tcp_pos.shape[1] * eps.log_dt:.1f} s ({condition}) in "
@@ -103,21 +110,28 @@ def _batched(tree, B):
 # ------------------------------------------------------------------------------------------------
 # Stages
 # ------------------------------------------------------------------------------------------------
-def stage_demos(ctx: Context) -> dict:
-    """Scripted expert demonstrations on randomised nominal worlds; keep the successful ones."""
-    n = int(ctx.cfg["demos"]["n"])
-    task = ctx.task
-    physics = task.sample_physics(ctx.key_for("demos"), n, "nominal")
-    expert = experts.get_expert(task)
-    be = ctx.backend("nominal")
-    obs0 = be.observe(be.reset(physics))
-    state0 = jax.vmap(expert.init)(obs0)
+def _hold(ps, obs, key):
+    return ps, ()
+
+
+def expert_policy(ctx: Context, condition: str, physics):
+    """(policy_fn, policy_state0, executor_fn, executor_state0) of the task's privileged scripted
+    expert (the demonstrator) on these worlds."""
+    expert = experts.get_expert(ctx.task)
+    be = ctx.backend(condition)
+    obs0 = be.observe(be.reset(sharding.shard_worlds(physics, ctx.mesh, int(physics.qpos0.shape[0]))))
 
     def executor_fn(es, plan, obs, wrench, t_plan, key):
         return expert.step(es, obs, wrench)
 
-    eps = ctx.run("nominal", physics, lambda ps, obs, k: (ps, ()), jnp.zeros((n,)), executor_fn, state0,
-                  label="demos")
+    return _hold, jnp.zeros((physics.qpos0.shape[0],)), executor_fn, jax.vmap(expert.init)(obs0)
+
+
+def stage_demos(ctx: Context) -> dict:
+    """Scripted expert demonstrations on randomised nominal worlds; keep the successful ones."""
+    n = int(ctx.cfg["demos"]["n"])
+    physics = ctx.task.sample_physics(ctx.key_for("demos"), n, "nominal")
+    eps = ctx.run("nominal", physics, *expert_policy(ctx, "nominal", physics), label="demos")
     keep = eps.success | bool(ctx.cfg["demos"]["keep_failed"])
     if keep.sum() < 2:
         raise RuntimeError(f"only {int(keep.sum())}/{n} expert demonstrations succeeded; need >= 2")
@@ -422,7 +436,7 @@ def method_policy(ctx: Context, method: str, B: int):
     if method == "acp":
         model = acp_lib.load(ctx.path("policy_acp"))
         init, fn = acp_lib.make_executor(model, ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"], ctx.task)
-        return (lambda ps, obs, k: (ps, ())), jnp.zeros((B,)), fn, _batched(init(), B)
+        return _hold, jnp.zeros((B,)), fn, _batched(init(), B)
     raise ValueError(f"unknown method {method!r}; known: gipd, dp, acp")
 
 

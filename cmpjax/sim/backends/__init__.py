@@ -23,7 +23,8 @@ def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
 
     Args:
       kind: ``"mujoco"``, ``"mjx"`` or ``"auto"``.
-      kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``; mjx: ``max_qvel``, ``device``).
+      kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``; mjx: ``max_qvel``, ``device``,
+        ``mesh`` to shard the world batch over devices, see ``cmpjax.sim.sharding``).
     """
     scene = task if isinstance(task, Scene) else scene_from_task(task, condition)
     kind = default_kind() if kind == "auto" else kind

@@ -6,6 +6,10 @@ then ``mjx.forward`` at the new state; raw arrays -> ``common.build_obs``). The 
 fields (``PhysicsParams.model``) that differ between worlds ride in the worlds pytree and are
 ``replace``d into the model inside the vmap. A world with non-finite state or command, or
 ``|qvel| > max_qvel``, is frozen (``where`` back to its previous data) and flagged.
+
+With ``mesh`` (``cmpjax.sim.sharding.world_mesh()``), ``reset`` and ``step_control`` place the
+world batch on the mesh (``NamedSharding`` on the world axis): the same jitted rollout then runs on
+1..N devices, each stepping its share of the worlds.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ from flax import struct
 from mujoco import mjx
 
 from cmpjax.sim.backends.common import Scene, build_obs, normal_force_rows
+from cmpjax.sim.sharding import constrain_worlds
 from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsParams, SimObs, WorldStatus
 
 
@@ -45,18 +50,22 @@ class MjxBackend:
       device: JAX device for the model (default: the default device).
       compiler_options: passed to ``jax.jit`` of reset/step/observe, e.g.
         ``{"xla_backend_optimization_level": 0}`` cuts CPU compile time ~30% (tests).
+      mesh: optional ``jax.sharding.Mesh`` with the axis ``"worlds"``: the world batch (which must
+        divide over its devices) is sharded over it; the model is replicated.
     """
 
     name = "mjx"
     is_jax = True
 
-    def __init__(self, scene: Scene, max_qvel: float = 1e3, device=None, compiler_options: dict | None = None):
+    def __init__(self, scene: Scene, max_qvel: float = 1e3, device=None, compiler_options: dict | None = None,
+                 mesh=None):
         self.scene = scene
         self.model = scene.model
         self.index = scene.index
         self.substeps = scene.substeps
         self.max_qvel = float(max_qvel)
         self.device = device or jax.devices()[0]
+        self.mesh = mesh
         self.mx = mjx.put_model(self.model, device=self.device)
         self._elliptic = bool(self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)
         jit = functools.partial(jax.jit, compiler_options=compiler_options)
@@ -93,8 +102,9 @@ class MjxBackend:
         q0, v0 = jnp.asarray(physics.qpos0, f), jnp.asarray(physics.qvel0, f)
         data = jax.vmap(one)(q0, v0, varying)
         bad = ~(jnp.all(jnp.isfinite(q0), 1) & jnp.all(jnp.isfinite(v0), 1))
-        return JaxWorlds(data=data, varying=varying, failed=bad,
-                         reason=jnp.where(bad, REASON_NAN, REASON_OK).astype(jnp.int32))
+        worlds = JaxWorlds(data=data, varying=varying, failed=bad,
+                           reason=jnp.where(bad, REASON_NAN, REASON_OK).astype(jnp.int32))
+        return constrain_worlds(worlds, self.mesh, B)
 
     def _step_control(self, worlds: JaxWorlds, ctrl, joint_torque=None) -> JaxWorlds:
         m, idx = self.model, self.index
@@ -121,7 +131,8 @@ class MjxBackend:
         failed = worlds.failed | new_fail
         keep_old = lambda a, b: jnp.where(failed.reshape((B,) + (1,) * (a.ndim - 1)), a, b)
         data = jax.tree_util.tree_map(keep_old, d0, d1)
-        return worlds.replace(data=data, failed=failed, reason=jnp.where(new_fail, code, worlds.reason))
+        out = worlds.replace(data=data, failed=failed, reason=jnp.where(new_fail, code, worlds.reason))
+        return constrain_worlds(out, self.mesh, B)
 
     def _raw(self, d: mjx.Data, var: dict) -> dict:
         """Raw arrays of ONE world (see backends.common)."""

@@ -33,6 +33,7 @@ class Task:
       max_time_s: episode length [s].
       sensors: SensorSpec of tracked bodies, joints and contact pairs.
       conditions: condition names ``build_spec``/``sample_physics`` accept.
+      object_bodies: names of the manipulated bodies (``experiments/sweep.py`` scales their mass).
     """
 
     name: str = "task"
@@ -43,6 +44,7 @@ class Task:
     max_time_s: float = 5.0
     sensors: SensorSpec = SensorSpec()
     conditions: tuple[str, ...] = ("nominal",)
+    object_bodies: tuple[str, ...] = ()
 
     # ---- static scene -------------------------------------------------------------------------
     @property

@@ -68,6 +68,7 @@ class BoxFlip(Task):
     policy_dt = 0.1
     physics_substeps = 2
     max_time_s = 3.0
+    object_bodies = ("box",)   # manipulated bodies (sweeps scale their mass)
     conditions = CONDITIONS + tuple(ALIASES)
     sensors = SensorSpec(tracked_bodies=("box",), tracked_joints=(),
                          contact_pairs=(("tool_finger", "box_geom"), ("box_geom", "step")))

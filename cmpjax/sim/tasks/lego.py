@@ -67,6 +67,7 @@ class Lego(Task):
     policy_dt = 0.1
     physics_substeps = 2
     max_time_s = 3.0
+    object_bodies = ()   # manipulated bodies (sweeps scale their mass)
     conditions = CONDITIONS + tuple(ALIASES)
     sensors = SensorSpec(tracked_bodies=("post",), tracked_joints=(), contact_pairs=(("tool_ee", "post"),))
     event_params = ev.EventParams(f_contact=0.2, f_push=1.0, rate_min=0.01, v_slip=0.01, lateral_jam=0.3,

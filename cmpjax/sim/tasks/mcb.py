@@ -87,6 +87,7 @@ class MCB(Task):
     policy_dt = 0.1
     physics_substeps = 2
     max_time_s = 2.5
+    object_bodies = ("lever",)   # manipulated bodies (sweeps scale their mass)
     conditions = CONDITIONS + tuple(ALIASES)
     sensors = SensorSpec(tracked_bodies=("switch",), tracked_joints=("lever_hinge",),
                          contact_pairs=(("tool_finger", "lever_geom"),))
