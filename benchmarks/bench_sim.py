@@ -1,7 +1,7 @@
 """Simulation throughput: physics world-steps/s and closed-loop control ticks/s, per backend.
 
-Scenes: the tool BoxFlip task (``cmpjax.sim.tasks.boxflip``) and an FR3 scene (the arm above a
-floor, ``FreeSpaceTask("fr3")``; there is no FR3 BoxFlip scene yet). For each backend and batch size:
+Scenes: the BoxFlip task with the floating finger tool (``"boxflip"``) and with the FR3 arm
+(``"boxflip_fr3"``, the same fixture on a platform). For each backend and batch size:
   physics: ``step_control`` with a fixed torque (mujoco: includes the per-tick observation copy-out;
            mjx: a jitted ``lax.scan`` of ticks), reported as world physics steps per second;
   closed loop: ``sim.rollout`` with a static impedance target (sensing + impedance + events
@@ -28,12 +28,11 @@ import numpy as np
 from cmpjax.control import impedance as imp
 from cmpjax.sim import rollout as ro
 from cmpjax.sim.backends import default_kind, make_backend
-from cmpjax.sim.tasks.base import FreeSpaceTask
 
 
 def _scenes():
     from cmpjax.sim.tasks import get_task
-    return {"tool_boxflip": get_task("boxflip"), "fr3_free": FreeSpaceTask("fr3", floor=True)}
+    return {"tool_boxflip": get_task("boxflip"), "fr3_boxflip": get_task("boxflip_fr3")}
 
 
 def _physics(task, B):

@@ -98,3 +98,56 @@ def test_expert_succeeds_most_heavy_trials():
     phys = TASK.sample_physics(jax.random.PRNGKey(5), 4, "heavy")
     res = experts.run(TASK, "heavy", phys, experts.get_expert(TASK))
     assert np.asarray(res.success).sum() >= 3
+
+
+# ------------------------------------------------------------------ FR3 variant
+FR3_TASK = get_task("boxflip_fr3")
+
+
+def _fk_tcp(task, qpos):
+    import mujoco
+    m = task.model("nominal")
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    mujoco.mj_forward(m, d)
+    return d.site_xpos[m.site("tcp").id].copy(), d.site_xmat[m.site("tcp").id].reshape(3, 3).copy(), d
+
+
+def test_fr3_variant_starts_at_the_tool_pose_relative_to_the_fixture():
+    """IK start (checked by MuJoCo forward kinematics): TCP at the tool task's start relative to the
+    box, finger along +x; per-world offsets by the first-order IK land within 0.3 mm of their target;
+    no robot contact at the start; within joint limits."""
+    q0, _ = FR3_TASK._fr3_start()
+    m = FR3_TASK.model("nominal")
+    qpos = m.qpos0.copy()
+    adr = [m.jnt_qposadr[m.joint(j).id] for j in FR3_TASK.robot_info.joints]
+    qpos[adr] = q0
+    p, R, _ = _fk_tcp(FR3_TASK, qpos)
+    np.testing.assert_allclose(p, FR3_TASK.tcp_start(), atol=1e-4)
+    np.testing.assert_allclose(R[:, 2], [1.0, 0.0, 0.0], atol=1e-3)
+    np.testing.assert_allclose(FR3_TASK.tcp_start() - np.asarray(bf.FR3_ORIGIN), bf.TOOL_START, atol=1e-12)
+    info = FR3_TASK.robot_info
+    assert np.all(q0 > np.array(info.q_min)) and np.all(q0 < np.array(info.q_max))
+    np.testing.assert_allclose(info.q_home, q0)                     # nullspace posture = start
+    phys = FR3_TASK.sample_physics(jax.random.PRNGKey(3), 6)
+    box = FR3_TASK.model("nominal").body("box").id
+    for w in range(6):
+        qp = np.asarray(phys.qpos0[w], float)
+        p, _, d = _fk_tcp(FR3_TASK, qp)
+        a = m.jnt_qposadr[m.joint("box_free").id]
+        box_offset = qp[a:a + 3] - np.array(m.body_pos[box])
+        # tool follows the box laterally (y) as in the tool task; the rest is the start jitter
+        assert abs((p - FR3_TASK.tcp_start())[1] - box_offset[1]) <= FR3_TASK.tool_jitter + 3e-4
+        assert np.all(np.abs(p - FR3_TASK.tcp_start() - [0, box_offset[1], 0]) <= FR3_TASK.tool_jitter + 3e-4)
+        robot_geoms = {i for i in range(m.ngeom) if m.geom_bodyid[i] in
+                       {m.body(f"fr3_link{k}").id for k in range(8)} | {m.body("fr3_tool").id}}
+        assert not any(d.contact[c].geom1 in robot_geoms or d.contact[c].geom2 in robot_geoms for c in range(d.ncon))
+
+
+def test_fr3_expert_flips_and_do_nothing_fails():
+    phys = FR3_TASK.sample_physics(jax.random.PRNGKey(0), 4)
+    res = experts.run(FR3_TASK, "nominal", phys, experts.get_expert(FR3_TASK))
+    assert np.asarray(res.success).sum() >= 3
+    idle = experts.run(FR3_TASK, "nominal", phys, experts.Hold())
+    assert not np.asarray(idle.success).any()
+    assert float(np.abs(np.asarray(idle.log.events.progress)).max()) < 0.05     # the box stays down

@@ -344,7 +344,7 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
 
 def get_expert(task, **kwargs):
     """The scripted expert of ``task`` (by ``task.name``); kwargs go to its constructor."""
-    experts = {"boxflip": BoxFlipExpert, "mcb": MCBExpert, "lego": LegoExpert}
+    experts = {"boxflip": BoxFlipExpert, "boxflip_fr3": BoxFlipExpert, "mcb": MCBExpert, "lego": LegoExpert}
     if task.name not in experts:
         raise ValueError(f"no expert for task {task.name!r}; known: {sorted(experts)}")
     return experts[task.name](task, **kwargs)

@@ -320,3 +320,45 @@ def robot_spec(kind: str, *, timestep: float = 0.001, floor: bool = False, **kwa
         spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.1])
     info = add_tool(spec, **kwargs) if kind == "tool" else add_fr3(spec, **kwargs) if kind == "fr3" else robot_info(kind)
     return spec, info
+
+
+def solve_ik(model: mujoco.MjModel, info: RobotInfo, pos, quat, q0=None, *, iters: int = 300,
+             damping: float = 1e-3, tol: float = 1e-6) -> np.ndarray:
+    """Joint configuration ``(n,)`` putting the TCP site at ``pos`` (3,) m with orientation ``quat``
+    (4,) wxyz: damped least squares on MuJoCo's site Jacobian, within the joint limits (host side,
+    for scene set-up). Starts from ``q0`` (default ``info.q_home``); other joints stay at ``qpos0``.
+
+    Raises:
+      ValueError: if the pose is not reached to 0.1 mm / 1 mrad (out of reach or at a limit).
+    """
+    d = mujoco.MjData(model)
+    adr = np.array([model.jnt_qposadr[model.joint(j).id] for j in info.joints])
+    dof = np.array([model.jnt_dofadr[model.joint(j).id] for j in info.joints])
+    site = model.site(info.tcp_site).id
+    q = np.array(info.q_home if q0 is None else q0, float)
+    lo, hi = np.array(info.q_min), np.array(info.q_max)
+    target_q = np.asarray(quat, float) / np.linalg.norm(quat)
+    jp, jr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    err = np.full(6, np.inf)
+    for _ in range(iters):
+        d.qpos[adr] = q
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        cur = np.zeros(4)
+        mujoco.mju_mat2Quat(cur, d.site_xmat[site])
+        dq_rot = np.zeros(4)
+        conj = cur * np.array([1, -1, -1, -1])
+        mujoco.mju_mulQuat(dq_rot, target_q, conj)
+        rot = np.zeros(3)
+        mujoco.mju_quat2Vel(rot, dq_rot if dq_rot[0] >= 0 else -dq_rot, 1.0)
+        err = np.concatenate([np.asarray(pos, float) - d.site_xpos[site], rot])
+        if np.linalg.norm(err[:3]) < tol and np.linalg.norm(err[3:]) < tol:
+            break
+        mujoco.mj_jacSite(model, d, jp, jr, site)
+        J = np.concatenate([jp, jr])[:, dof]
+        step = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
+        q = np.clip(q + step, lo, hi)
+    if np.linalg.norm(err[:3]) > 1e-4 or np.linalg.norm(err[3:]) > 1e-3:
+        raise ValueError(f"solve_ik: pose not reached (position error {np.linalg.norm(err[:3]):.2e} m, "
+                         f"rotation error {np.linalg.norm(err[3:]):.2e} rad): out of reach or at a joint limit")
+    return q

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import functools
 
-TASKS = ("boxflip", "mcb", "lego")
+TASKS = ("boxflip", "mcb", "lego", "boxflip_fr3")
 
 
 @functools.lru_cache(maxsize=None)
@@ -16,6 +16,9 @@ def get_task(name: str):
     if name == "boxflip":
         from cmpjax.sim.tasks.boxflip import BoxFlip
         return BoxFlip()
+    if name == "boxflip_fr3":
+        from cmpjax.sim.tasks.boxflip import BoxFlip
+        return BoxFlip("fr3")
     if name == "mcb":
         from cmpjax.sim.tasks.mcb import MCB
         return MCB()

@@ -14,6 +14,12 @@ about its wall-side bottom edge (its end face would rotate into the wall), and p
 wall cannot lift it (friction only resists). A ledge of height ``STEP_H`` is the wall that stops the
 pivot edge from sliding while leaving room to rotate (reconstruction of the paper's fixture).
 
+Robots: the floating finger tool (``BoxFlip()``, task ``"boxflip"``) or the FR3 with a 0.15 m finger
+(``BoxFlip("fr3")``, task ``"boxflip_fr3"``): the same fixture moved by ``FR3_ORIGIN`` onto a platform
+that ends short of the arm's wrist (the wrist must pass below the finger's height to push
+horizontally), the arm starting at the same TCP pose relative to the fixture (inverse kinematics,
+nullspace posture there).
+
 Conditions: ``"nominal"``; ``"heavy"`` (alias ``"challenging"``): box mass x5 (inertia x5), same
 geometry and look (GIPD: "a visually unchanged box nearly five times its training mass").
 
@@ -22,12 +28,14 @@ Progress = flip angle / 90 deg; success = flip angle > 80 deg with the box at re
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 from cmpjax.geometry import quaternion
 from cmpjax.sim import robots
@@ -49,6 +57,12 @@ TOOL_START = (STEP_X - BOX_L - 0.03, 0.0, BOX_H - PUSH_DEPTH)
 SUCCESS_ANGLE = math.radians(80.0)
 REST_OMEGA = 0.5
 BALANCE_ANGLE = math.atan2(BOX_L / 2, BOX_H / 2 - STEP_H)
+
+FR3_ORIGIN = (0.2, 0.0, 0.3)              # FR3 variant: fixture offset (platform top at z = 0.3) [m]
+# IK seed: the arm in its x-z plane; a finger pointing +x needs joint 6 near its upper limit (4.52).
+FR3_IK_SEED = (0.0, 0.3, 0.0, -2.5, 0.0, 4.3, math.pi / 4)
+FR3_TIP_LENGTH = 0.15                     # FR3 variant: finger length [m]
+FR3_PLATFORM = (0.58, 1.0)                # FR3 variant: platform x extent [m] (the wrist stays behind it)
 
 CONDITIONS = ("nominal", "heavy")
 ALIASES = {"challenging": "heavy"}
@@ -72,6 +86,7 @@ class BoxFlip(Task):
     conditions = CONDITIONS + tuple(ALIASES)
     sensors = SensorSpec(tracked_bodies=("box",), tracked_joints=(),
                          contact_pairs=(("tool_finger", "box_geom"), ("box_geom", "step")))
+    origin = (0.0, 0.0, 0.0)   # fixture offset [m] (table top at z = origin[2])
     event_params = ev.EventParams(f_contact=0.2, f_push=1.0, rate_min=0.02, v_slip=0.03, dt=0.002)
     # Per-world randomisation ranges (nominal distribution).
     gap_max = 0.002        # box front face to riser [m], uniform [0, gap_max]
@@ -80,22 +95,68 @@ class BoxFlip(Task):
     mass_jitter = 0.1      # relative, uniform +-
     tool_jitter = 0.005    # tool start offset [m], uniform +- per axis
 
+    def __init__(self, robot: str = "tool"):
+        if robot not in ("tool", "fr3"):
+            raise ValueError(f"robot must be 'tool' or 'fr3', got {robot!r}")
+        self.robot = robot
+        if robot == "fr3":
+            self.name, self.origin = "boxflip_fr3", FR3_ORIGIN
+            self.sensors = dataclasses.replace(self.sensors, contact_pairs=(("fr3_finger", "box_geom"),
+                                                                             ("box_geom", "step")))
+
+    @property
+    def robot_info(self):
+        """Tool: the default tool. FR3: nullspace posture ``q_home`` = the IK start configuration."""
+        if self.robot == "tool":
+            return robots.tool_info()
+        return dataclasses.replace(robots.fr3_info(), q_home=tuple(float(v) for v in self._fr3_start()[0]))
+
+    def tcp_start(self) -> np.ndarray:
+        """(3,) nominal TCP start position [m] (behind the far face, below its top edge)."""
+        return np.array(TOOL_START) + np.array(self.origin)
+
+    @functools.lru_cache(maxsize=None)
+    def _fr3_start(self):
+        """FR3: IK start configuration (7,) and the joint offsets per unit TCP offset (7, 3)."""
+        m = self.model("nominal")
+        info = robots.fr3_info()
+        q = robots.solve_ik(m, info, self.tcp_start(), TOOL_QUAT, q0=FR3_IK_SEED)
+        d = mujoco.MjData(m)
+        d.qpos[[m.jnt_qposadr[m.joint(j).id] for j in info.joints]] = q
+        mujoco.mj_forward(m, d)
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, m.site(info.tcp_site).id)
+        dof = [m.jnt_dofadr[m.joint(j).id] for j in info.joints]
+        J = np.concatenate([jp, jr])[:, dof]
+        return q, np.linalg.pinv(J)[:, :3]
+
     def build_spec(self, condition: str = "nominal") -> mujoco.MjSpec:
         c = _condition(condition)
         spec = new_spec(self.control_dt / self.physics_substeps)
         w = spec.worldbody
-        w.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.05],
-                   friction=[FRICTION["table"], 0.005, 1e-4])
+        ox, _, z0 = self.origin
+        if self.robot == "tool":
+            w.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.05],
+                       friction=[FRICTION["table"], 0.005, 1e-4])
+        else:
+            x0, x1 = FR3_PLATFORM
+            w.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.5, 1.5, 0.05])
+            w.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[(x1 - x0) / 2, 0.25, z0 / 2],
+                       pos=[(x0 + x1) / 2, 0.0, z0 / 2], friction=[FRICTION["table"], 0.005, 1e-4],
+                       rgba=[0.6, 0.5, 0.4, 1])
         w.add_geom(name="step", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.08, 0.12, STEP_H / 2],
-                   pos=[STEP_X + 0.08, 0.0, STEP_H / 2], friction=[FRICTION["step"], 0.005, 1e-4],
+                   pos=[ox + STEP_X + 0.08, 0.0, z0 + STEP_H / 2], friction=[FRICTION["step"], 0.005, 1e-4],
                    rgba=[0.5, 0.5, 0.55, 1])
-        box = w.add_body(name="box", pos=[STEP_X - BOX_L / 2, 0.0, BOX_H / 2])
+        box = w.add_body(name="box", pos=[ox + STEP_X - BOX_L / 2, 0.0, z0 + BOX_H / 2])
         box.add_freejoint(name="box_free")
         mass = BOX_MASS * (HEAVY_FACTOR if c == "heavy" else 1.0)
         box.add_geom(name="box_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[BOX_L / 2, BOX_W / 2, BOX_H / 2],
                      mass=mass, friction=[FRICTION["box"], 0.005, 1e-4], rgba=[0.8, 0.6, 0.3, 1])
-        robots.add_tool(spec, tip="finger", pos=TOOL_START, quat=TOOL_QUAT)
-        spec.geom("tool_finger").friction = [FRICTION["finger"], 0.005, 1e-4]
+        if self.robot == "tool":
+            robots.add_tool(spec, tip="finger", pos=TOOL_START, quat=TOOL_QUAT)
+        else:
+            robots.add_fr3(spec, tool="finger", tip_length=FR3_TIP_LENGTH)
+        spec.geom(self.sensors.contact_pairs[0][0]).friction = [FRICTION["finger"], 0.005, 1e-4]
         return spec
 
     @functools.lru_cache(maxsize=None)
@@ -117,11 +178,18 @@ class BoxFlip(Task):
         tool = jax.random.uniform(k[4], (n, 3), minval=-self.tool_jitter, maxval=self.tool_jitter)
         qpos = jnp.tile(jnp.asarray(m.qpos0, jnp.float32), (n, 1))
         a = m.jnt_qposadr[m.joint("box_free").id]
-        box_pos = jnp.stack([STEP_X - BOX_L / 2 - gap, y, jnp.full((n,), BOX_H / 2)], -1)
+        ox, _, z0 = self.origin
+        box_pos = jnp.stack([ox + STEP_X - BOX_L / 2 - gap, y, jnp.full((n,), z0 + BOX_H / 2)], -1)
         box_quat = quaternion.exp(jnp.stack([jnp.zeros(n), jnp.zeros(n), yaw], -1))
         qpos = qpos.at[:, a:a + 3].set(box_pos).at[:, a + 3:a + 7].set(box_quat)
-        t = m.jnt_qposadr[m.joint("tool_x").id]
-        qpos = qpos.at[:, t:t + 3].set(tool + jnp.stack([jnp.zeros(n), y, jnp.zeros(n)], -1))
+        offset = tool + jnp.stack([jnp.zeros(n), y, jnp.zeros(n)], -1)
+        if self.robot == "tool":
+            t = m.jnt_qposadr[m.joint("tool_x").id]
+            qpos = qpos.at[:, t:t + 3].set(offset)
+        else:   # first-order IK around the start configuration (offsets of a few mm)
+            q0, Jinv = self._fr3_start()
+            adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in robots.FR3_JOINTS])
+            qpos = qpos.at[:, adr].set(jnp.asarray(q0, jnp.float32) + offset @ jnp.asarray(Jinv.T, jnp.float32))
         bid = m.body("box").id
         body_mass = jnp.tile(jnp.asarray(m.body_mass, jnp.float32), (n, 1))
         body_inertia = jnp.tile(jnp.asarray(m.body_inertia, jnp.float32), (n, 1, 1))
