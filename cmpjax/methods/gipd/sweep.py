@@ -55,6 +55,10 @@ def grid_cells(cfg: dict) -> tuple[list[dict], list[str]]:
 def make_context(run_cfg: dict, sweep_cfg: dict, run_dir: str, log: Callable[[str], None]) -> pipeline.Context:
     """A pipeline Context over the trained run, with the sweep's backend, threads, episode length
     and (mjx, ``shard``) a world mesh over all local devices."""
+    from cmpjax.io.config import merge
+    from cmpjax.methods.gipd.defaults import DEFAULTS as RUN_DEFAULTS
+
+    run_cfg = merge(RUN_DEFAULTS, run_cfg, where="the run's config.yaml")   # keys added since the run keep defaults
     cfg = dict(run_cfg, backend=sweep_cfg["backend"], n_threads=sweep_cfg["n_threads"],
                episode_s=sweep_cfg["episode_s"] if sweep_cfg["episode_s"] is not None else run_cfg["episode_s"])
     kind = pipeline.backends.default_kind() if cfg["backend"] == "auto" else cfg["backend"]
