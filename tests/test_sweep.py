@@ -123,3 +123,20 @@ def test_sharded_sweep_batch_matches_unsharded():
     tcp = np.asarray(sh["tcp"])
     assert np.abs(tcp[:, -1] - tcp[:, 0]).max() > 0.01      # the expert moved: a real rollout
     assert np.abs(np.asarray(sh["wrench"])).max() > 1.0        # and pushed the box
+
+
+def test_mass_scaling_recomputes_derived_constants_like_a_compiled_model():
+    """A nominal box scaled x5 at runtime carries the constants MuJoCo compiles for a 5x box."""
+    from cmpjax.sim.tasks.scene import DERIVED_FIELDS
+    from cmpjax.sim.types import PhysicsParams
+
+    task = get_task("boxflip")
+    m, mh = task.model("nominal"), task.model("heavy")
+    phys = PhysicsParams(qpos0=jax.numpy.asarray(m.qpos0[None]), qvel0=jax.numpy.zeros((1, m.nv)), model={})
+    out = sweep.apply_cell(task, m, phys, {"object_mass_scale": 5})
+    for k in DERIVED_FIELDS:
+        np.testing.assert_allclose(np.asarray(out.model[k])[0], getattr(mh, k), rtol=1e-5, err_msg=k)
+    jit = task.sample_physics(jax.random.PRNGKey(0), 4)           # +-10 % mass jitter per world
+    box = m.body("box").id
+    np.testing.assert_allclose(np.asarray(jit.model["body_subtreemass"])[:, box], np.asarray(jit.model["body_mass"])[:, box], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jit.model["body_subtreemass"])[:, 0], np.asarray(jit.model["body_mass"]).sum(1), rtol=1e-6)

@@ -9,7 +9,8 @@ condition, whatever the grid size).
 Variables (:data:`VARIABLES`):
   condition: a task condition (``nominal``, ``challenging`` or the task's own name); it selects
     the compiled scene, so cells are grouped by it.
-  object_mass_scale: factor on the mass and inertia of ``task.object_bodies`` (e.g. the box).
+  object_mass_scale: factor on the mass and inertia of ``task.object_bodies`` (e.g. the box), with
+    MuJoCo's derived constants recomputed per world (``scene.with_derived_constants``).
   friction_scale: factor on the sliding friction of every geom (MuJoCo takes the larger of a
     pair's two coefficients, so the contact friction scales by the same factor).
   tool_offset_y: lateral shift of the tool's start position [m] (initial-pose variation).
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cmpjax.eval.metrics import wilson_interval
+from cmpjax.sim.tasks.scene import with_derived_constants
 from cmpjax.sim.types import PhysicsParams
 
 VARIABLES = ("condition", "object_mass_scale", "friction_scale", "tool_offset_y")
@@ -87,7 +89,8 @@ def apply_cell(task, model, physics: PhysicsParams, cell: Mapping[str, Any]) -> 
             qpos = qpos.at[:, a].add(v)
         else:
             raise ValueError(f"unknown sweep variable {name!r}; known: {', '.join(VARIABLES)}")
-    return physics.replace(qpos0=qpos, model=fields)
+    out = physics.replace(qpos0=qpos, model=fields)
+    return with_derived_constants(model, out) if "object_mass_scale" in cell else out
 
 
 def summarize(cells: Sequence[Mapping[str, Any]], success: Mapping[str, np.ndarray]) -> list[dict]:

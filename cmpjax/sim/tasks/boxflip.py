@@ -41,7 +41,7 @@ from cmpjax.geometry import quaternion
 from cmpjax.sim import robots
 from cmpjax.sim.tasks import events as ev
 from cmpjax.sim.tasks.base import Task
-from cmpjax.sim.tasks.scene import new_spec, resolve_condition
+from cmpjax.sim.tasks.scene import new_spec, resolve_condition, with_derived_constants
 from cmpjax.sim.types import PhysicsParams, SensorSpec, SimObs
 
 # Geometry [m], mass [kg] (reconstruction; the paper gives none).
@@ -167,7 +167,7 @@ class BoxFlip(Task):
     def sample_physics(self, key, n_worlds: int, condition: str = "nominal") -> PhysicsParams:
         """Per-world box placement (gap to the riser, lateral offset, yaw), mass (+-10 %, x5 when
         heavy) and tool start offset. Shapes: qpos0 (n, nq), qvel0 (n, nv), model body_mass (n, nbody),
-        body_inertia (n, nbody, 3)."""
+        body_inertia (n, nbody, 3) and their derived constants (``scene.with_derived_constants``)."""
         m = self.model(_condition(condition))
         k = jax.random.split(key, 5)
         n = n_worlds
@@ -195,8 +195,8 @@ class BoxFlip(Task):
         body_inertia = jnp.tile(jnp.asarray(m.body_inertia, jnp.float32), (n, 1, 1))
         body_mass = body_mass.at[:, bid].multiply(mscale)
         body_inertia = body_inertia.at[:, bid].multiply(mscale[:, None])
-        return PhysicsParams(qpos0=qpos, qvel0=jnp.zeros((n, m.nv), jnp.float32),
-                             model={"body_mass": body_mass, "body_inertia": body_inertia})
+        return with_derived_constants(m, PhysicsParams(qpos0=qpos, qvel0=jnp.zeros((n, m.nv), jnp.float32),
+                                                       model={"body_mass": body_mass, "body_inertia": body_inertia}))
 
     # ---- pure JAX, one world --------------------------------------------------------------------
     @staticmethod

@@ -24,3 +24,40 @@ def resolve_condition(condition: str, conditions: tuple[str, ...], aliases: dict
     if c not in conditions:
         raise ValueError(f"condition must be one of {tuple(conditions) + tuple(aliases)}, got {condition!r}")
     return c
+
+
+# Inertial model fields and the constants MuJoCo derives from them at compile time (mj_setConst).
+INERTIAL_FIELDS = ("body_mass", "body_inertia")
+DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "dof_M0")
+
+
+def with_derived_constants(model: mujoco.MjModel, physics):
+    """``physics`` (PhysicsParams, B worlds) plus the per-world derived constants of its inertial
+    overrides (``body_mass``/``body_inertia`` in ``physics.model``), recomputed by ``mj_setConst``.
+
+    Backends write per-world model fields as given and never recompute derived constants, and
+    stale ones change the physics: a box made 5x heavier through ``body_mass`` alone keeps the
+    nominal ``body_subtreemass`` (used for the subtree centres of mass in ``mj_comPos``) and its
+    contacts behave unlike a box compiled 5x heavier (the BoxFlip expert flipped 8/8 compiled
+    heavy boxes and 0/8 runtime-scaled ones). Host-side (NumPy/MuJoCo), ~0.1 ms per world.
+    """
+    import copy
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    fields = {k: np.asarray(v) for k, v in physics.model.items()}
+    if not any(k in fields for k in INERTIAL_FIELDS):
+        return physics
+    B = int(physics.qpos0.shape[0])
+    m = copy.copy(model)
+    d = mujoco.MjData(m)
+    out = {k: np.zeros((B,) + np.shape(getattr(model, k))) for k in DERIVED_FIELDS}
+    for i in range(B):
+        for k in INERTIAL_FIELDS:
+            getattr(m, k)[...] = fields[k][i] if k in fields else getattr(model, k)
+        mujoco.mj_setConst(m, d)
+        for k in DERIVED_FIELDS:
+            out[k][i] = getattr(m, k)
+    derived = {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
+    return physics.replace(model={**physics.model, **derived})
