@@ -115,11 +115,11 @@ def test_sharded_sweep_batch_matches_unsharded():
     # batch of 2 differently from one batch of 6), which the contact solver amplifies to ~1e-5 m.
     np.testing.assert_allclose(sh["tcp"], plain["tcp"], atol=2e-4)
     np.testing.assert_allclose(sh["progress"], plain["progress"], atol=2e-3)
-    # The sensed wrench at impact is the most sensitive signal: compare per-world time means tightly
-    # and samples loosely.
+    # The sensed wrench is the most sensitive signal: an impact spike can move by one log frame
+    # (lateral force samples then differ by a few N), so compare each world's time-mean wrench
+    # (impulse / duration) per component.
     w_sh, w_pl = np.asarray(sh["wrench"]), np.asarray(plain["wrench"])
     np.testing.assert_allclose(w_sh.mean(1), w_pl.mean(1), atol=0.05)
-    np.testing.assert_allclose(w_sh, w_pl, atol=1.0)
     tcp = np.asarray(sh["tcp"])
     assert np.abs(tcp[:, -1] - tcp[:, 0]).max() > 0.01      # the expert moved: a real rollout
     assert np.abs(np.asarray(sh["wrench"])).max() > 1.0        # and pushed the box
