@@ -12,7 +12,7 @@ timeout "${2:-420}" python experiments/gipd_boxflip.py --config full --out $runs
 echo "[gpu_gipd_full] pipeline rc=$? wall=$(( $(date +%s) - t0 )) s" >> "$out/gipd_full.log"
 run=$(ls -d $runs/gipd_boxflip/* | tail -1)
 cp "$run/tables.md" "$run/metrics.json" "$run/fig4_gipd_rollout.png" "$out/" 2>/dev/null
-if [ -f "$run/metrics.json" ] && [ "${2:-420}" != 0 ]; then
+if [ -f "$run/metrics.json" ]; then
   t0=$(date +%s)
   timeout "${3:-120}" python experiments/sweep.py --out $runs backend=mjx ${SWEEP_ARGS:-} > "$out/sweep_mjx.log" 2>&1
   echo "[gpu_gipd_full] sweep rc=$? wall=$(( $(date +%s) - t0 )) s" >> "$out/sweep_mjx.log"

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 
 import jax
 import numpy as np
@@ -67,9 +68,11 @@ def test_summarize_and_marginal():
 
 
 def test_padded_size_and_shard_errors():
-    mesh = sharding.world_mesh()
+    four = types.SimpleNamespace(devices=np.empty(4))             # stand-in for a 4-device mesh
+    assert [sharding.padded_size(n, four) for n in (1, 4, 5, 8)] == [4, 4, 8, 8]
     assert sharding.padded_size(5, None) == 5
-    assert sharding.padded_size(5, mesh) % mesh.devices.size == 0
+    with pytest.raises(ValueError, match="6 worlds does not split over 4 devices; pad it to 8"):
+        sharding.shard_worlds({"x": np.zeros((6, 2))}, four, 6)
     with pytest.raises(ValueError, match="at least one device"):
         sharding.world_mesh([])
 

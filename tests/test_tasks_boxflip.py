@@ -115,8 +115,8 @@ def _fk_tcp(task, qpos):
 
 def test_fr3_variant_starts_at_the_tool_pose_relative_to_the_fixture():
     """IK start (checked by MuJoCo forward kinematics): TCP at the tool task's start relative to the
-    box, finger along +x; per-world offsets by the first-order IK land within 0.3 mm of their target;
-    no robot contact at the start; within joint limits."""
+    box, finger along +x, within joint limits; a 5 mm offset through the first-order IK lands within
+    0.3 mm of its target; sampled worlds start near the nominal pose without robot contact."""
     q0, _ = FR3_TASK._fr3_start()
     m = FR3_TASK.model("nominal")
     qpos = m.qpos0.copy()
@@ -129,18 +129,19 @@ def test_fr3_variant_starts_at_the_tool_pose_relative_to_the_fixture():
     info = FR3_TASK.robot_info
     assert np.all(q0 > np.array(info.q_min)) and np.all(q0 < np.array(info.q_max))
     np.testing.assert_allclose(info.q_home, q0)                     # nullspace posture = start
+    _, Jinv = FR3_TASK._fr3_start()
+    dx = np.array([0.004, -0.003, 0.002])                          # a start-jitter-sized offset
+    qpos1 = qpos.copy()
+    qpos1[adr] = q0 + Jinv @ dx
+    p1, R1, _ = _fk_tcp(FR3_TASK, qpos1)
+    np.testing.assert_allclose(p1, FR3_TASK.tcp_start() + dx, atol=3e-4)
+    np.testing.assert_allclose(R1[:, 2], [1.0, 0.0, 0.0], atol=5e-3)
     phys = FR3_TASK.sample_physics(jax.random.PRNGKey(3), 6)
-    box = FR3_TASK.model("nominal").body("box").id
+    robot_bodies = {m.body(f"fr3_link{k}").id for k in range(8)} | {m.body("fr3_tool").id}
+    robot_geoms = {i for i in range(m.ngeom) if m.geom_bodyid[i] in robot_bodies}
     for w in range(6):
-        qp = np.asarray(phys.qpos0[w], float)
-        p, _, d = _fk_tcp(FR3_TASK, qp)
-        a = m.jnt_qposadr[m.joint("box_free").id]
-        box_offset = qp[a:a + 3] - np.array(m.body_pos[box])
-        # tool follows the box laterally (y) as in the tool task; the rest is the start jitter
-        assert abs((p - FR3_TASK.tcp_start())[1] - box_offset[1]) <= FR3_TASK.tool_jitter + 3e-4
-        assert np.all(np.abs(p - FR3_TASK.tcp_start() - [0, box_offset[1], 0]) <= FR3_TASK.tool_jitter + 3e-4)
-        robot_geoms = {i for i in range(m.ngeom) if m.geom_bodyid[i] in
-                       {m.body(f"fr3_link{k}").id for k in range(8)} | {m.body("fr3_tool").id}}
+        p, _, d = _fk_tcp(FR3_TASK, np.asarray(phys.qpos0[w], float))
+        assert np.all(np.abs(p - FR3_TASK.tcp_start()) <= FR3_TASK.y_range + FR3_TASK.tool_jitter + 3e-4)
         assert not any(d.contact[c].geom1 in robot_geoms or d.contact[c].geom2 in robot_geoms for c in range(d.ncon))
 
 

@@ -1,8 +1,8 @@
 # GPU-machine preset: 64 demonstrations, bigger networks, 6000 training steps, 500 trials per method
 # and condition. Physics on the C engine over 16 host threads (networks, sampler, executor and
-# impedance jitted on the GPU): for these contact-rich scenes it needs no per-batch-size XLA
-# compile of the whole rollout, which is what makes mjx slow to start (see README, "GPU").
-# For batched physics on the GPU itself use backend=mjx (and experiments/sweep.py for sweeps).
+# impedance jitted on the GPU), chosen because it needs no XLA compile of the whole rollout per
+# batch size (mjx benchmark runs of the full sizes timed out on the GPU machine); not yet timed
+# end to end on a GPU. For batched physics on the GPU itself use backend=mjx.
 backend: mujoco
 n_threads: 16
 demos:

@@ -1,7 +1,11 @@
 """Scene-building helpers shared by the GIPD task scenes (MjSpec, static)."""
 from __future__ import annotations
 
+import copy
+
+import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 
 def new_spec(timestep: float) -> mujoco.MjSpec:
@@ -39,13 +43,8 @@ def with_derived_constants(model: mujoco.MjModel, physics):
     stale ones change the physics: a box made 5x heavier through ``body_mass`` alone keeps the
     nominal ``body_subtreemass`` (used for the subtree centres of mass in ``mj_comPos``) and its
     contacts behave unlike a box compiled 5x heavier (the BoxFlip expert flipped 8/8 compiled
-    heavy boxes and 0/8 runtime-scaled ones). Host-side (NumPy/MuJoCo), ~0.1 ms per world.
+    heavy boxes and 0/8 runtime-scaled ones). Host-side (NumPy/MuJoCo), one ``mj_setConst`` per world.
     """
-    import copy
-
-    import jax.numpy as jnp
-    import numpy as np
-
     fields = {k: np.asarray(v) for k, v in physics.model.items()}
     if not any(k in fields for k in INERTIAL_FIELDS):
         return physics
