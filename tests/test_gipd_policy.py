@@ -167,3 +167,21 @@ def test_dp_variant_shapes_and_training(dataset):
     np.testing.assert_allclose(jnp.linalg.norm(traj.q, axis=-1), 1.0, atol=1e-5)
     with pytest.raises(ValueError, match="head"):
         gp.PolicyConfig(obs_dim=4, head="mlp")
+
+
+def test_next_boundary_carries_pose_rates_and_resets_stiffness_and_direction_rates():
+    from cmpjax.methods.gipd import execution as ex
+    from scipy.spatial.transform import Rotation
+    dt, v, w = 0.002, np.array([0.03, -0.01, 0.02]), 0.7          # m/s, rad/s about z
+    t = np.array([0.1 - dt, 0.1])
+    p = np.array([0.4, 0.0, 0.05]) + t[:, None] * v
+    q = Rotation.from_rotvec(np.outer(w * t, [0, 0, 1])).as_quat()[:, [3, 0, 1, 2]]
+    K = np.stack([np.diag([900.0, 1000, 1100]), np.diag([800.0, 1000, 1200])]) / 1000.0
+    n = np.array([[1.0, 0, 0], [np.cos(0.01), np.sin(0.01), 0]])
+    b = ex._next_boundary(*(jnp.asarray(x, jnp.float32) for x in (p, q, K, n)), dt)
+    np.testing.assert_allclose(b.p, p[-1], atol=1e-6)
+    np.testing.assert_allclose(b.pdot, v, atol=2e-4)
+    np.testing.assert_allclose(b.omega, [0, 0, w], atol=2e-3)
+    np.testing.assert_allclose(b.K, K[-1], atol=1e-6)
+    np.testing.assert_allclose(b.n, n[-1], atol=1e-6)
+    assert float(jnp.abs(b.Kdot).max()) == 0.0 and float(jnp.abs(b.ndot).max()) == 0.0

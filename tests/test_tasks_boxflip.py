@@ -57,7 +57,7 @@ def test_flip_angle_and_observation():
     got = jax.vmap(lambda qq: TASK.flip_angle(o1.replace(body_quat=qq[None])))(jnp.asarray(q, jnp.float32))
     np.testing.assert_allclose(got, th, atol=1e-5)
     v = TASK.observe(o1)
-    assert v.shape == (26,) and np.all(np.isfinite(v))
+    assert v.shape == (14,) and np.all(np.isfinite(v))
     assert float(TASK.flip_angle(o1)) == pytest.approx(0.0, abs=1e-4)
 
 

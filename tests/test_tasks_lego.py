@@ -81,7 +81,7 @@ def test_expert_inserts_and_do_nothing_fails():
     s0 = ctl.init_state(jnp.array([True, True, False]), experts.initial_obs(TASK, "nominal", phys))
     res = experts.run(TASK, "nominal", phys, ctl, state0=s0)
     assert np.asarray(res.success).tolist() == [True, True, False]
-    assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (20,)
+    assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (14,)
     assert not np.asarray(res.log.events.contact)[2].any()
 
 

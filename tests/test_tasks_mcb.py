@@ -91,7 +91,7 @@ def test_expert_toggles_and_do_nothing_fails():
     assert np.all(phi[:2] > mcb.PHI_ON) and phi[2] < -mcb.PHI0 + math.radians(3)
     e = res.log.events
     assert not np.asarray(e.contact_lost)[:2].any() and not np.asarray(e.contact)[2].any()
-    assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (18,)
+    assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (11,)
 
 
 @pytest.mark.slow

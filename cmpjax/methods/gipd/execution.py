@@ -14,7 +14,8 @@ Three policies share that executor: :func:`replay_policy` (direct replay of a de
 pose, stiffness and direction, optionally gated by a frozen timing model: the curriculum),
 :func:`gipd_policy` (diffusion sample -> GIP -> control-rate decode) and :func:`dp_policy`
 (Diffusion Policy pose chunks, fixed stiffness, never gated). A plan's boundary state is the
-previous plan's nominal at the replanning instant, so consecutive primitives join smoothly.
+previous plan's nominal at the replanning instant, so consecutive primitives join smoothly (pose
+C1, stiffness and direction C0: see :func:`_next_boundary`).
 """
 from __future__ import annotations
 
@@ -159,10 +160,18 @@ def init_boundary_state(h_o: int, obs_dim: int, K0, n0) -> BoundaryState:
 
 
 def _next_boundary(p, q, K, n, dt) -> gip.GIPBoundary:
-    """Boundary from the last two control-rate samples ``(..., 2, ·)`` (finite-difference rates)."""
+    """Boundary of the next plan from the last two control-rate samples ``(..., 2, ·)`` of this one.
+
+    The pose carries its finite-difference rates (``pdot``, ``omega``: the motion joins C1); the
+    stiffness and direction carry only their values (``Kdot = ndot = 0``: C0). Reason (measured on
+    BoxFlip, default preset): a sampled plan's ``K`` and ``n`` channels wiggle, so their end rates
+    (|ndot| ~ 2 /s, |Kdot| ~ 0.5 k_ref/s after the first plan) lie far outside the smooth labelled
+    rates of the training boundaries. The network, conditioned on them, then predicts the pivot
+    phase during the approach; the plans climbed over the box and GIPD failed every trial (0/20).
+    With C0 stiffness and direction the same policy flipped 6/20 (19/20 with pose-only
+    observations)."""
     omega = quat.log_at(q[-2], q[-1]) / dt
-    return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega,
-                        Kdot=(K[-1] - K[-2]) / dt, ndot=(n[-1] - n[-2]) / dt)
+    return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega)
 
 
 def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, control_dt: float,

@@ -67,7 +67,13 @@ class Task:
 
     # ---- pure JAX, one world --------------------------------------------------------------------
     def observe(self, obs: SimObs) -> jnp.ndarray:
-        """Policy observation (obs_dim,): proprioception + object state, NEVER the wrench."""
+        """Policy observation (obs_dim,): proprioception + object state, NEVER the wrench.
+
+        The GIPD tasks give poses only (TCP and object pose, joint angles), as a camera and joint
+        encoders would; the history ``h_o`` carries motion. Velocities are left out on purpose:
+        measured on BoxFlip (default preset), adding the TCP and box twists lowered ACP from 10/20
+        to 4/20 and DP from 7/20 to 3/20 (compounding: a small rise read back as the pivot phase).
+        """
         raise NotImplementedError
 
     def joint_torque(self, physics: PhysicsParams, obs: SimObs) -> jnp.ndarray | None:

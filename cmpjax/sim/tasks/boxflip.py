@@ -74,7 +74,8 @@ def _condition(condition: str) -> str:
 
 class BoxFlip(Task):
     """BoxFlip task (see module docstring). Tracked: body ``box``; contact pairs
-    (finger, box), (box, step). Observation (26,): tcp pos, quat, twist; box pos, quat, twist."""
+    (finger, box), (box, step). Observation (14,): tcp pos, quat; box pos, quat (poses only: see
+    :meth:`cmpjax.sim.tasks.base.Task.observe`)."""
 
     name = "boxflip"
     robot = "tool"
@@ -207,8 +208,7 @@ class BoxFlip(Task):
 
     def observe(self, obs: SimObs) -> jnp.ndarray:
         r = obs.robot
-        return jnp.concatenate([r.tcp_pos, r.tcp_quat, r.tcp_vel, obs.body_pos[0], obs.body_quat[0],
-                                obs.body_vel[0]])
+        return jnp.concatenate([r.tcp_pos, r.tcp_quat, obs.body_pos[0], obs.body_quat[0]])
 
     def events_init(self):
         return ev.init()

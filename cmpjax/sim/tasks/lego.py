@@ -58,8 +58,7 @@ def _condition(condition: str) -> str:
 
 class Lego(Task):
     """LEGO insertion (see module docstring). Tracked: body ``post``; contact pair (brick = tool
-    end-effector body, post). Observation (20,): tcp pos, quat, twist (13), post pos (3), post
-    quat (4). The brick opening is ``CAVITY_DEPTH + CAP_T`` below the TCP along the tool z axis."""
+    end-effector body, post). Observation (14,): tcp pos, quat (7), post pos (3), post quat (4). The brick opening is ``CAVITY_DEPTH + CAP_T`` below the TCP along the tool z axis."""
 
     name = "lego"
     robot = "tool"
@@ -170,7 +169,7 @@ class Lego(Task):
 
     def observe(self, obs: SimObs) -> jnp.ndarray:
         r = obs.robot
-        return jnp.concatenate([r.tcp_pos, r.tcp_quat, r.tcp_vel, obs.body_pos[0], obs.body_quat[0]])
+        return jnp.concatenate([r.tcp_pos, r.tcp_quat, obs.body_pos[0], obs.body_quat[0]])
 
     def events_init(self):
         return ev.init()

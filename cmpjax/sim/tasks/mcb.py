@@ -78,8 +78,8 @@ def lever_axes(phi):
 
 class MCB(Task):
     """MCB toggle task (see module docstring). Tracked: body ``switch`` (its origin is the lever
-    hinge), joint ``lever_hinge``; contact pair (finger, lever). Observation (18,): tcp pos, quat,
-    twist (13), hinge position (3), lever angle and rate (2)."""
+    hinge), joint ``lever_hinge``; contact pair (finger, lever). Observation (11,): tcp pos, quat
+    (7), hinge position (3), lever angle (1)."""
 
     name = "mcb"
     robot = "tool"
@@ -156,8 +156,7 @@ class MCB(Task):
 
     def observe(self, obs: SimObs) -> jnp.ndarray:
         r = obs.robot
-        return jnp.concatenate([r.tcp_pos, r.tcp_quat, r.tcp_vel, obs.body_pos[0], obs.joint_pos[:1],
-                                obs.joint_vel[:1]])
+        return jnp.concatenate([r.tcp_pos, r.tcp_quat, obs.body_pos[0], obs.joint_pos[:1]])
 
     def events_init(self):
         return ev.init()
