@@ -172,3 +172,18 @@ def test_stiffness_eigendirections_honoured_under_known_force():
     # The wrench sensor sees the applied force (environment on robot), torque ~ 0.
     np.testing.assert_allclose(res.log.wrench[:, -1, :3], forces, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(res.log.wrench[:, -1, 3:], 0.0, atol=1e-3)
+
+
+def test_tool_survives_an_orientation_target_beyond_its_euler_singularity():
+    """A 100 deg target about the middle hinge's axis: the hinge stops at its limit (no gimbal lock)."""
+    from cmpjax.geometry import quaternion
+    task = FreeSpaceTask("tool", floor=False)
+    lim = robots.TOOL_HINGE_LIMIT
+    turn = quaternion.exp(jnp.array([[0.0, np.radians(100.0), 0.0]]))
+    res, _, _ = _run_static(task, 1, lambda o: (o.robot.tcp_pos, quaternion.multiply(turn, o.robot.tcp_quat)),
+                            jnp.full((1,), 1000.0)[:, None, None] * jnp.eye(3),
+                            jnp.full((1,), 30.0)[:, None, None] * jnp.eye(3), 1.0)
+    assert not bool(np.asarray(res.failed)[0])
+    q = np.asarray(res.final_obs.robot.q)[0]
+    assert np.all(np.isfinite(q)) and np.abs(q[3:]).max() <= lim + 0.06   # soft limit: a few 0.01 rad
+    assert np.abs(q[3:]).max() > lim - 0.1                                # it went there

@@ -103,6 +103,10 @@ def _add_tip(body, tip: str, tip_length: float, tip_radius: float, prefix: str) 
 # ------------------------------------------------------------------------------------------------
 TOOL_JOINTS = ("tool_x", "tool_y", "tool_z", "tool_rx", "tool_ry", "tool_rz")
 TOOL_FORCE_MAX = (200.0, 200.0, 200.0, 20.0, 20.0, 20.0)
+# Tool hinge range [rad] about the q = 0 orientation. The three hinges are Euler angles, singular
+# (gimbal lock) where the middle one reaches pi/2; a policy whose orientation drifts that far used to
+# blow the simulation up (|qvel| > 1e3 within one step). The limits keep the chart regular.
+TOOL_HINGE_LIMIT = 1.2
 
 
 def add_tool(spec: mujoco.MjSpec, *, tip: str = "finger", pos=(0.0, 0.0, 0.3), quat=(0.0, 1.0, 0.0, 0.0),
@@ -112,7 +116,8 @@ def add_tool(spec: mujoco.MjSpec, *, tip: str = "finger", pos=(0.0, 0.0, 0.3), q
 
     Joints (in order): slides along world x, y, z, then hinges about x, y, z (intrinsic, through the
     TCP), so ``q = 0`` puts the TCP at ``pos`` with orientation ``quat`` (wxyz; default points the
-    tip straight down, tool +z = world -z). Every joint has a motor (gear 1, limits ``force_max``).
+    tip straight down, tool +z = world -z); the hinges are limited to ``+-TOOL_HINGE_LIMIT`` rad (away
+    from the Euler singularity). Every joint has a motor (gear 1, limits ``force_max``).
     The tip lies along the tool's +z axis and the TCP site is at the tip end.
 
     Args:
@@ -132,7 +137,9 @@ def add_tool(spec: mujoco.MjSpec, *, tip: str = "finger", pos=(0.0, 0.0, 0.3), q
     carriage.gravcomp = 1.0 if gravcomp else 0.0
     for name, axis, typ in zip(TOOL_JOINTS, np.eye(3).tolist() * 2,
                                [mujoco.mjtJoint.mjJNT_SLIDE] * 3 + [mujoco.mjtJoint.mjJNT_HINGE] * 3):
-        carriage.add_joint(name=name, type=typ, axis=axis)
+        j = carriage.add_joint(name=name, type=typ, axis=axis)
+        if typ == mujoco.mjtJoint.mjJNT_HINGE:
+            limit_hinge(spec, j, -TOOL_HINGE_LIMIT, TOOL_HINGE_LIMIT)
     # The ee body is rotated and shifted so that its tip end (the TCP) sits at the carriage origin.
     ee = carriage.add_body(name="tool_ee", quat=list(quat))
     ee.gravcomp = 1.0 if gravcomp else 0.0
@@ -149,6 +156,13 @@ def add_tool(spec: mujoco.MjSpec, *, tip: str = "finger", pos=(0.0, 0.0, 0.3), q
     return tool_info(force_max=force_max, tip=tip)
 
 
+def limit_hinge(spec: mujoco.MjSpec, joint, lo: float, hi: float) -> None:
+    """Limit a hinge ``joint`` of ``spec`` to ``[lo, hi]`` rad (MjSpec ranges follow ``compiler.degree``)."""
+    ang = 180.0 / math.pi if spec.compiler.degree else 1.0
+    joint.range = [lo * ang, hi * ang]
+    joint.limited = True
+
+
 def _rotate(q, v):
     w, x, y, z = q / np.linalg.norm(q)
     R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -163,7 +177,8 @@ def tool_info(force_max=TOOL_FORCE_MAX, tip: str = "finger") -> RobotInfo:
     return RobotInfo(kind="tool", joints=TOOL_JOINTS, actuators=tuple(j + "_motor" for j in TOOL_JOINTS),
                      tcp_site="tcp", ee_body="tool_ee",
                      tip_geom={"finger": "tool_finger", "flat": "tool_pad", "none": ""}[tip],
-                     q_home=(0.0,) * 6, q_min=(-inf,) * 6, q_max=(inf,) * 6,
+                     q_home=(0.0,) * 6, q_min=(-inf,) * 3 + (-TOOL_HINGE_LIMIT,) * 3,
+                     q_max=(inf,) * 3 + (TOOL_HINGE_LIMIT,) * 3,
                      qd_max=(2.0, 2.0, 2.0, 6.0, 6.0, 6.0), tau_max=tuple(float(f) for f in force_max))
 
 
@@ -230,7 +245,6 @@ def add_fr3(spec: mujoco.MjSpec, *, tool: str = "finger", tip_length: float = 0.
       menagerie_dir: optional path to a local MuJoCo Menagerie ``franka_fr3`` folder; its
         ``assets/link{i}*.obj`` meshes are added as visual-only geoms (no collision).
     """
-    ang = 180.0 / math.pi if spec.compiler.degree else 1.0   # MjSpec joint ranges follow compiler.degree
     parent = spec.worldbody
     base = parent.add_body(name="fr3_link0")
     _robot_geom(base, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[-0.04, 0, 0.075, -0.04, 0, 0.12],
@@ -246,8 +260,7 @@ def add_fr3(spec: mujoco.MjSpec, *, tool: str = "finger", tip_length: float = 0.
         body.fullinertia = list(inert)
         body.explicitinertial = True
         j = body.add_joint(name=FR3_JOINTS[i - 1], type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
-        j.range = [FR3_Q_MIN[i - 1] * ang, FR3_Q_MAX[i - 1] * ang]
-        j.limited = True
+        limit_hinge(spec, j, FR3_Q_MIN[i - 1], FR3_Q_MAX[i - 1])
         j.solref_limit = [0.005, 1.0]   # stiff limit constraint (penetration < 0.02 rad at 87 Nm)
         j.armature = float(armature[i - 1])
         j.damping = [float(damping), 0.0, 0.0]

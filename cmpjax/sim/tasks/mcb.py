@@ -108,9 +108,7 @@ class MCB(Task):
                     pos=[0, 0, -0.0075 - 0.0005], rgba=[0.9, 0.9, 0.9, 1])
         lever = sw.add_body(name="lever")
         j = lever.add_joint(name="lever_hinge", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0])
-        ang = 180.0 / math.pi if spec.compiler.degree else 1.0   # MjSpec ranges follow compiler.degree
-        j.range = [-PHI_STOP * ang, PHI_STOP * ang]
-        j.limited = True
+        robots.limit_hinge(spec, j, -PHI_STOP, PHI_STOP)
         j.damping = [LEVER_DAMPING, 0, 0]
         j.armature = LEVER_ARMATURE
         lever.add_geom(name="lever_geom", type=mujoco.mjtGeom.mjGEOM_BOX,
