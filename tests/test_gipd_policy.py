@@ -169,7 +169,7 @@ def test_dp_variant_shapes_and_training(dataset):
         gp.PolicyConfig(obs_dim=4, head="mlp")
 
 
-def test_next_boundary_carries_pose_rates_and_resets_stiffness_and_direction_rates():
+def test_next_boundary_pose_rates_always_stiffness_and_direction_rates_on_request():
     from cmpjax.methods.gipd import execution as ex
     from scipy.spatial.transform import Rotation
     dt, v, w = 0.002, np.array([0.03, -0.01, 0.02]), 0.7          # m/s, rad/s about z
@@ -184,4 +184,10 @@ def test_next_boundary_carries_pose_rates_and_resets_stiffness_and_direction_rat
     np.testing.assert_allclose(b.omega, [0, 0, w], atol=2e-3)
     np.testing.assert_allclose(b.K, K[-1], atol=1e-6)
     np.testing.assert_allclose(b.n, n[-1], atol=1e-6)
-    assert float(jnp.abs(b.Kdot).max()) == 0.0 and float(jnp.abs(b.ndot).max()) == 0.0
+    assert float(jnp.abs(b.Kdot).max()) == 0.0 and float(jnp.abs(b.ndot).max()) == 0.0   # default "pose"
+    a = ex._next_boundary(*(jnp.asarray(x, jnp.float32) for x in (p, q, K, n)), dt, "all")
+    np.testing.assert_allclose(a.pdot, b.pdot) and np.testing.assert_allclose(a.omega, b.omega)
+    np.testing.assert_allclose(a.Kdot, (K[1] - K[0]) / dt, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(a.ndot, (n[1] - n[0]) / dt, rtol=1e-3, atol=2e-3)
+    with pytest.raises(ValueError, match="rates must be one of"):
+        ex._next_boundary(*(jnp.asarray(x, jnp.float32) for x in (p, q, K, n)), dt, "none")

@@ -33,6 +33,7 @@ DEFAULTS = {
         "down_dims": [32, 64],  # U-Net widths
         "obs_embed": 64,
         "k_ref": 1500.0,        # N/m, unit of the GIP stiffness channel
+        "chain_rates": "pose",  # rates the next plan's boundary inherits: "pose" (K, n: values only) or "all"
     },
     "train": {
         "steps": 1500,

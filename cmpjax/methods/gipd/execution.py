@@ -15,7 +15,7 @@ pose, stiffness and direction, optionally gated by a frozen timing model: the cu
 :func:`gipd_policy` (diffusion sample -> GIP -> control-rate decode) and :func:`dp_policy`
 (Diffusion Policy pose chunks, fixed stiffness, never gated). A plan's boundary state is the
 previous plan's nominal at the replanning instant, so consecutive primitives join smoothly (pose
-C1, stiffness and direction C0: see :func:`_next_boundary`).
+C1; stiffness and direction C0 by default: see :func:`_next_boundary`).
 """
 from __future__ import annotations
 
@@ -159,29 +159,43 @@ def init_boundary_state(h_o: int, obs_dim: int, K0, n0) -> BoundaryState:
     return BoundaryState(frame=jnp.asarray(0, jnp.int32), hist=jnp.zeros((h_o, obs_dim)), b=b)
 
 
-def _next_boundary(p, q, K, n, dt) -> gip.GIPBoundary:
+CHAIN_RATES = ("pose", "all")
+
+
+def _next_boundary(p, q, K, n, dt, rates: str = "pose") -> gip.GIPBoundary:
     """Boundary of the next plan from the last two control-rate samples ``(..., 2, ·)`` of this one.
 
-    The pose carries its finite-difference rates (``pdot``, ``omega``: the motion joins C1); the
-    stiffness and direction carry only their values (``Kdot = ndot = 0``: C0). Reason (measured on
-    BoxFlip, default preset): a sampled plan's ``K`` and ``n`` channels wiggle, so their end rates
-    (|ndot| ~ 2 /s, |Kdot| ~ 0.5 k_ref/s after the first plan) lie far outside the smooth labelled
-    rates of the training boundaries. The network, conditioned on them, then predicts the pivot
-    phase during the approach; the plans climbed over the box and GIPD failed every trial (0/20).
-    With C0 stiffness and direction the same policy flipped 6/20 (19/20 with pose-only
-    observations)."""
+    The pose always carries its finite-difference rates (``pdot``, ``omega``: the motion joins C1).
+    ``rates="pose"`` (default) passes only the values of the stiffness and direction
+    (``Kdot = ndot = 0``: C0); ``"all"`` their finite-difference rates too.
+
+    Why the default (measured, default preset, 20 nominal trials; see the README): a sampled plan's
+    ``K`` and ``n`` end rates (|ndot| ~ 2 /s, |Kdot| ~ 0.5 k_ref/s on BoxFlip) lie far outside the
+    smooth labelled rates of the training boundaries, and the network, conditioned on them,
+    predicted the pivot phase during the approach (BoxFlip GIPD 0/20 with "all", 19/20 with
+    "pose", seed 0). On MCB, whose interaction direction really turns with the lever, "all" did
+    better (seed 0: 20/20 vs 13/20; seed 1: 10/20 vs 1/20 with the same trained policies).
+    """
+    if rates not in CHAIN_RATES:
+        raise ValueError(f"rates must be one of {CHAIN_RATES}, got {rates!r}")
     omega = quat.log_at(q[-2], q[-1]) / dt
-    return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega)
+    if rates == "pose":
+        return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega)
+    return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega,
+                        Kdot=(K[-1] - K[-2]) / dt, ndot=(n[-1] - n[-2]) / dt)
 
 
 def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, control_dt: float,
-                k_ref: float = 1.0, steps: int | None = None) -> Callable:
+                k_ref: float = 1.0, steps: int | None = None, chain_rates: str = "pose") -> Callable:
     """GIPD policy function: sample a nominal GIP from the observation history (eqs. 1-3, 12-15),
     refit it exactly (it lies in the decoder's span) and decode it at the control-rate timestamps
     of the next policy step (``ticks + 1`` samples; the last one is the next boundary).
 
     The GIP's stiffness channel is in units of ``k_ref`` N/m (the AIRM loss is scale-invariant; the
-    scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``."""
+    scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``. ``chain_rates``: which
+    rates the next boundary inherits (:func:`_next_boundary`)."""
+    if chain_rates not in CHAIN_RATES:
+        raise ValueError(f"chain_rates must be one of {CHAIN_RATES}, got {chain_rates!r}")
     cfg = policy.config
     times = jnp.asarray(cfg.times, jnp.float32)
     fine = jnp.arange(ticks + 1, dtype=jnp.float32) * control_dt
@@ -197,7 +211,7 @@ def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, cont
         A, Z = _timing(a_model, z_model, hist, o.dtype)
         plan = Nominal(p=dense.p[:ticks], q=dense.q[:ticks], K=k_ref * dense.K[:ticks], n=dense.n[:ticks],
                        A=A, Z=Z, eligible=jnp.asarray(True))
-        nb = _next_boundary(dense.p[-2:], dense.q[-2:], dense.K[-2:], dense.n[-2:], control_dt)
+        nb = _next_boundary(dense.p[-2:], dense.q[-2:], dense.K[-2:], dense.n[-2:], control_dt, chain_rates)
         return BoundaryState(frame=ps.frame + 1, hist=hist, b=nb), plan
 
     return policy_fn

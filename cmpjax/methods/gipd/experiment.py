@@ -63,7 +63,7 @@ def main(task: str, argv: list[str] | None = None, config_dir: str | os.PathLike
             if changed != saved:
                 raise ValueError("--resume reuses the run's saved config; overrides would change it. "
                                  "Start a new run instead.")
-        cfg = saved
+        cfg = config_io.merge(DEFAULTS, saved, where=f"{run_dir}/config.yaml")   # keys added since keep defaults
     else:
         run_dir = runs.new_run_dir(args.out, name)
         runs.atomic_write_text(os.path.join(run_dir, "config.yaml"), config_io.dump_yaml(cfg))

@@ -427,7 +427,8 @@ def method_policy(ctx: Context, method: str, B: int):
         if method == "gipd":
             a_model, z_model = load_timing(ctx.path("timing_models.npz"), obs_dim, h_o)
             K0 = ctx.cfg["labels"]["k_perp"] / k_ref * jnp.eye(3)
-            fn = ex.gipd_policy(ctx.task, pol, a_model, z_model, ctx.ticks, ctx.task.control_dt, k_ref)
+            fn = ex.gipd_policy(ctx.task, pol, a_model, z_model, ctx.ticks, ctx.task.control_dt, k_ref,
+                                chain_rates=ctx.cfg["policy"]["chain_rates"])
         else:
             K0 = ctx.cfg["dp"]["stiffness"] / k_ref * jnp.eye(3)
             fn = ex.dp_policy(ctx.task, pol, ctx.ticks, ctx.task.control_dt, ctx.cfg["dp"]["stiffness"])
@@ -500,6 +501,8 @@ def write_report(ctx: Context, results: dict) -> str:
 
 def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
+    if cfg["policy"]["chain_rates"] not in ex.CHAIN_RATES:
+        raise ValueError(f"policy.chain_rates must be one of {ex.CHAIN_RATES}, got {cfg['policy']['chain_rates']!r}")
     ctx = Context(cfg, run_dir, log)
     log(f"[gipd] backend {ctx.backend_kind} on {ctx.device}; {cfg['demos']['n']} demos")
     results: dict = {}
