@@ -1,6 +1,7 @@
 """GIPD on BoxFlip against Diffusion Policy and ACP (GIPD Tables II-IV, in simulation).
 
     python experiments/gipd_boxflip.py                     # CPU default preset
+    python experiments/gipd_boxflip.py --config medium     # CPU preset: 64 demos, 100/50 trials (~11 min)
     python experiments/gipd_boxflip.py --config full       # GPU-machine preset (64 demos, 500 trials; backend=mjx for GPU physics)
     python experiments/gipd_boxflip.py --resume            # continue the latest run
     python experiments/gipd_boxflip.py eval.nominal_trials=50 seed=1

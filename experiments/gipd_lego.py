@@ -1,6 +1,7 @@
 """GIPD on LEGO insertion against Diffusion Policy and ACP (GIPD Tables II-IV, in simulation).
 
     python experiments/gipd_lego.py                     # CPU default preset
+    python experiments/gipd_lego.py --config medium     # CPU preset: 64 demos, 100/50 trials
     python experiments/gipd_lego.py --config full       # GPU-machine preset (64 demos, 500 trials; backend=mjx for GPU physics)
     python experiments/gipd_lego.py --resume            # continue the latest run
     python experiments/gipd_lego.py eval.nominal_trials=50 seed=1
