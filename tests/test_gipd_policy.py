@@ -186,8 +186,9 @@ def test_next_boundary_pose_rates_always_stiffness_and_direction_rates_on_reques
     np.testing.assert_allclose(b.n, n[-1], atol=1e-6)
     assert float(jnp.abs(b.Kdot).max()) == 0.0 and float(jnp.abs(b.ndot).max()) == 0.0   # default "pose"
     a = ex._next_boundary(*(jnp.asarray(x, jnp.float32) for x in (p, q, K, n)), dt, "all")
-    np.testing.assert_allclose(a.pdot, b.pdot) and np.testing.assert_allclose(a.omega, b.omega)
+    np.testing.assert_allclose(a.pdot, b.pdot)
+    np.testing.assert_allclose(a.omega, b.omega)
     np.testing.assert_allclose(a.Kdot, (K[1] - K[0]) / dt, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(a.ndot, (n[1] - n[0]) / dt, rtol=1e-3, atol=2e-3)
-    with pytest.raises(ValueError, match="rates must be one of"):
-        ex._next_boundary(*(jnp.asarray(x, jnp.float32) for x in (p, q, K, n)), dt, "none")
+    with pytest.raises(ValueError, match="chain_rates must be one of"):
+        ex.gipd_policy(None, None, None, None, 50, dt, chain_rates="none")

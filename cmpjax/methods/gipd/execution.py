@@ -176,13 +176,16 @@ def _next_boundary(p, q, K, n, dt, rates: str = "pose") -> gip.GIPBoundary:
     "pose", seed 0). On MCB, whose interaction direction really turns with the lever, "all" did
     better (seed 0: 20/20 vs 13/20; seed 1: 10/20 vs 1/20 with the same trained policies).
     """
-    if rates not in CHAIN_RATES:
-        raise ValueError(f"rates must be one of {CHAIN_RATES}, got {rates!r}")
+    check_chain_rates(rates)
     omega = quat.log_at(q[-2], q[-1]) / dt
-    if rates == "pose":
-        return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega)
-    return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega,
-                        Kdot=(K[-1] - K[-2]) / dt, ndot=(n[-1] - n[-2]) / dt)
+    Kdot, ndot = ((K[-1] - K[-2]) / dt, (n[-1] - n[-2]) / dt) if rates == "all" else (None, None)
+    return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega, Kdot=Kdot, ndot=ndot)
+
+
+def check_chain_rates(rates: str, name: str = "chain_rates") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``rates`` is one of :data:`CHAIN_RATES`."""
+    if rates not in CHAIN_RATES:
+        raise ValueError(f"{name} must be one of {CHAIN_RATES}, got {rates!r}")
 
 
 def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, control_dt: float,
@@ -194,8 +197,7 @@ def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, cont
     The GIP's stiffness channel is in units of ``k_ref`` N/m (the AIRM loss is scale-invariant; the
     scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``. ``chain_rates``: which
     rates the next boundary inherits (:func:`_next_boundary`)."""
-    if chain_rates not in CHAIN_RATES:
-        raise ValueError(f"chain_rates must be one of {CHAIN_RATES}, got {chain_rates!r}")
+    check_chain_rates(chain_rates)
     cfg = policy.config
     times = jnp.asarray(cfg.times, jnp.float32)
     fine = jnp.arange(ticks + 1, dtype=jnp.float32) * control_dt

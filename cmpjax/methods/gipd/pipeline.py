@@ -501,8 +501,7 @@ def write_report(ctx: Context, results: dict) -> str:
 
 def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
-    if cfg["policy"]["chain_rates"] not in ex.CHAIN_RATES:
-        raise ValueError(f"policy.chain_rates must be one of {ex.CHAIN_RATES}, got {cfg['policy']['chain_rates']!r}")
+    ex.check_chain_rates(cfg["policy"]["chain_rates"], "policy.chain_rates")   # before any stage runs
     ctx = Context(cfg, run_dir, log)
     log(f"[gipd] backend {ctx.backend_kind} on {ctx.device}; {cfg['demos']['n']} demos")
     results: dict = {}

@@ -58,7 +58,8 @@ def _condition(condition: str) -> str:
 
 class Lego(Task):
     """LEGO insertion (see module docstring). Tracked: body ``post``; contact pair (brick = tool
-    end-effector body, post). Observation (14,): tcp pos, quat (7), post pos (3), post quat (4). The brick opening is ``CAVITY_DEPTH + CAP_T`` below the TCP along the tool z axis."""
+    end-effector body, post). Observation (14,): tcp pos, quat (7), post pos (3), post quat (4).
+    The brick opening is ``CAVITY_DEPTH + CAP_T`` below the TCP along the tool z axis."""
 
     name = "lego"
     robot = "tool"
