@@ -56,6 +56,33 @@ def test_resume_refuses_changed_config(run_dir):
         experiment.main("boxflip", ["--resume", str(run_dir), "seed=5"], config_dir=ROOT / "configs" / "gipd")
 
 
+def test_reuse_data_retrains_on_the_same_data(run_dir, tmp_path):
+    """--reuse-data with another train_seed: the data stages are copied (same bytes, not rerun),
+    training starts from a different init, and a key the data depends on is refused up front."""
+    import jax
+    import numpy as np
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd import policy as gpolicy
+    new = Path(experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY,
+                                           "train_seed=7", "eval.methods=[gipd]"],
+                               config_dir=ROOT / "configs" / "gipd"))
+    log = (new / "log.txt").read_text()
+    for stage in pipeline.DATA_STAGES:
+        assert f"[resume] stage {stage!r} already done" in log
+    for name in ("demos.npz", "labels.npz", "replay.npz", "curriculum_labels.npz", "timing_models.npz"):
+        assert (new / "data" / name).read_bytes() == (run_dir / "data" / name).read_bytes(), name
+    m = json.loads((new / "metrics.json").read_text())
+    assert m["seed"] == 0 and m["train_seed"] == 7 and list(m["eval"]["nominal"]) == ["gipd"]
+    a = jax.tree_util.tree_leaves(gpolicy.load_policy(str(run_dir / "data" / "policy_gipd"))[0].variables)
+    b = jax.tree_util.tree_leaves(gpolicy.load_policy(str(new / "data" / "policy_gipd"))[0].variables)
+    assert len(a) == len(b) and any(not np.allclose(x, y) for x, y in zip(a, b))
+    n_runs = len(list((tmp_path / "gipd_boxflip").iterdir()))
+    with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY, "seed=3"],
+                        config_dir=ROOT / "configs" / "gipd")
+    assert len(list((tmp_path / "gipd_boxflip").iterdir())) == n_runs   # no run folder made
+
+
 def test_bad_input_is_named(tmp_path):
     with pytest.raises(ValueError, match="unknown config key 'train.step'"):
         experiment.main("boxflip", ["--out", str(tmp_path), "train.step=3"], config_dir=ROOT / "configs" / "gipd")

@@ -72,3 +72,33 @@ def test_stages_resume_skips_done(tmp_path):
     assert s2.run("a", lambda: calls.append(2) or {"x": 2}) == {"x": 1}
     assert calls == [1]
     assert runs.latest_run_dir(tmp_path, "exp") == d
+
+
+def test_differences_names_changed_leaves():
+    a = {"seed": 0, "train": {"steps": 100, "lr": 1e-3}, "eval": {"methods": ["gipd"]}}
+    b = {"seed": 0, "train": {"steps": 200, "lr": 1e-3}, "eval": {"methods": ["gipd", "dp"]}, "extra": 1}
+    assert config.differences(a, b) == ["eval.methods", "extra", "train.steps"]
+    assert config.differences(a, a) == []
+
+
+def test_copy_stages_copies_files_then_marks_done(tmp_path):
+    src, dst = runs.new_run_dir(tmp_path, "a"), runs.new_run_dir(tmp_path, "b")
+    s = runs.Stages(src, log=lambda m: None)
+    os.makedirs(os.path.join(src, "data"))
+    for name in ("demos.npz", "curriculum_0.npz", "policy_x.npz"):
+        with open(os.path.join(src, "data", name), "w") as f:
+            f.write(name)
+    s.run("demos", lambda: {"n": 3})
+    s.run("curriculum", lambda: {"k": 1})
+    with pytest.raises(ValueError, match=r"not finished stage\(s\) \['timing'\]"):
+        runs.copy_stages(src, dst, ["demos", "timing"], ["demos.npz"])
+    assert not os.path.exists(os.path.join(dst, "stages.json"))
+    assert runs.copy_stages(src, dst, ["demos", "curriculum"], ["demos.npz", "curriculum_*.npz"]) == \
+        {"demos": {"n": 3}, "curriculum": {"k": 1}}
+    assert sorted(os.listdir(os.path.join(dst, "data"))) == ["curriculum_0.npz", "demos.npz"]
+    assert open(os.path.join(dst, "data", "demos.npz")).read() == "demos.npz"
+    calls = []
+    assert runs.Stages(dst, log=lambda m: None).run("demos", lambda: calls.append(1)) == {"n": 3}
+    assert calls == []
+    with pytest.raises(FileNotFoundError, match="no stages.json"):
+        runs.copy_stages(str(tmp_path), dst, ["demos"], [])

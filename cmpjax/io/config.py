@@ -106,5 +106,18 @@ def load_config(defaults: Mapping[str, Any], preset: str | os.PathLike | None = 
     return apply_overrides(cfg, overrides)
 
 
+def differences(a: Mapping[str, Any], b: Mapping[str, Any], _prefix: str = "") -> list[str]:
+    """Dotted paths of the leaf values that differ between two configs (or exist in only one)."""
+    out = []
+    for k in sorted(set(a) | set(b), key=str):
+        path = f"{_prefix}{k}"
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out.extend(differences(va, vb, path + "."))
+        elif k not in a or k not in b or va != vb:
+            out.append(path)
+    return out
+
+
 def dump_yaml(cfg: Mapping[str, Any]) -> str:
     return yaml.safe_dump(dict(cfg), sort_keys=False)

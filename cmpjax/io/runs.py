@@ -102,6 +102,40 @@ class Stages:
         return self.done[name]
 
 
+def copy_stages(src_run: str, dst_run: str, names, patterns, subdir: str = "data") -> dict:
+    """Mark stages ``names`` of ``src_run`` done in ``dst_run``, copying their files.
+
+    ``patterns`` (globs) name the files under ``<run>/<subdir>`` those stages wrote. The files are
+    copied first and ``stages.json`` is written last (atomically), so an interrupted copy leaves
+    the stages to be recomputed, never marked done without their files. Returns the copied
+    stages' stored results.
+
+    Raises:
+      FileNotFoundError: ``src_run`` has no ``stages.json``.
+      ValueError: a stage of ``names`` has not finished in ``src_run``.
+    """
+    import glob
+    import shutil
+    path = os.path.join(src_run, "stages.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{src_run} is not a run folder (no stages.json)")
+    done = read_json(path)
+    missing = [n for n in names if n not in done]
+    if missing:
+        raise ValueError(f"{src_run} has not finished stage(s) {missing}; finish it with --resume first")
+    dst_data = os.path.join(dst_run, subdir)
+    os.makedirs(dst_data, exist_ok=True)
+    for pattern in patterns:
+        for f in sorted(glob.glob(os.path.join(src_run, subdir, pattern))):
+            tmp = os.path.join(dst_data, ".tmp-" + os.path.basename(f))
+            shutil.copy2(f, tmp)
+            os.replace(tmp, os.path.join(dst_data, os.path.basename(f)))
+    out = {n: done[n] for n in names}
+    dst = os.path.join(dst_run, "stages.json")
+    atomic_write_json(dst, {**(read_json(dst) if os.path.exists(dst) else {}), **out})
+    return out
+
+
 class Tee:
     """A log function: print a line to stdout (flushed) and append it to ``path``."""
 

@@ -110,7 +110,7 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig) -> dict:
             ep_l.append(e)
     hist, buf = np.stack(hist_l).astype(np.float32), np.stack(buf_l).astype(np.float32)
     act, ep = np.stack(act_l).astype(np.float32), np.asarray(ep_l)
-    val_ep = np.isin(ep, np.nonzero(emetrics.episode_split(demos.n, 0.2, int(cfg["seed"])))[0])
+    val_ep = np.isin(ep, np.nonzero(emetrics.episode_split(demos.n, 0.2, ctx.train_seed))[0])
     tr_i = ~val_ep
     scaler = spectral.fit_minmax(wrench_features(jnp.asarray(buf[tr_i])))
     model = ACPModel(variables={}, obs_norm=gdata.fit_normalizer(hist[tr_i], 1),
@@ -132,7 +132,7 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig) -> dict:
         return mse, {"mse": mse}
 
     cond0 = _cond(model, jnp.asarray(hist[:1]), jnp.asarray(buf[:1]))
-    variables = nets.init_params(net, ctx.key_for("init-acp"), jnp.zeros((1, H, ACT_DIM)), jnp.zeros(1, jnp.int32),
+    variables = nets.init_params(net, ctx.key_for("init-acp", train=True), jnp.zeros((1, H, ACT_DIM)), jnp.zeros(1, jnp.int32),
                                  cond0)
     ctx.log(f"  [train acp] {int(tr_i.sum())} train / {int(val_ep.sum())} val windows")
     take = lambda m: {k: v[m] for k, v in data.items()}

@@ -7,7 +7,8 @@ with the paper's trial counts (20 nominal, 10 challenging, per method).
 
 DEFAULTS = {
     "task": "boxflip",
-    "seed": 0,
+    "seed": 0,                  # worlds, demonstrations, curriculum and timing classifiers
+    "train_seed": None,         # network init, validation split, minibatches; None = seed
     "backend": "auto",          # mujoco | mjx | auto (mjx when JAX sees a GPU)
     "n_threads": 2,             # C-engine worker threads (mujoco backend)
     "episode_s": None,          # episode length [s]; None = the task's own (smoke tests shorten it)

@@ -1,12 +1,14 @@
 """Command-line entry point shared by ``experiments/gipd_{boxflip,mcb,lego}.py``.
 
     python experiments/gipd_boxflip.py [--config default|full|PATH] [--resume [RUN_DIR]]
-                                       [--out runs] [key=value ...]
+                                       [--reuse-data RUN_DIR] [--out runs] [key=value ...]
 
 Resolves the config (defaults <- preset <- overrides, unknown keys rejected), opens a run folder
 ``<out>/gipd_<task>/<timestamp>/`` (or reopens one with ``--resume``), writes the resolved
 ``config.yaml`` and runs :func:`cmpjax.methods.gipd.pipeline.run_pipeline`, whose stages are
-skipped on resume when already done. Everything printed is also appended to ``<run>/log.txt``.
+skipped on resume when already done. ``--reuse-data RUN_DIR`` starts a new run from the finished
+data stages (demos, labels, curriculum, timing) of RUN_DIR, e.g. to retrain with ``train_seed=1``.
+Everything printed is also appended to ``<run>/log.txt``.
 """
 from __future__ import annotations
 
@@ -46,6 +48,9 @@ def main(task: str, argv: list[str] | None = None, config_dir: str | os.PathLike
     ap.add_argument("--config", default="default", help="preset name in configs/gipd (default, full) or a YAML path")
     ap.add_argument("--resume", nargs="?", const="latest", default=None,
                     help="reopen a run folder (default: the latest) and skip its finished stages")
+    ap.add_argument("--reuse-data", metavar="RUN_DIR", default=None,
+                    help="new run that starts from RUN_DIR's finished data stages (demos, labels, curriculum, "
+                         "timing); only training and evaluation keys may differ, e.g. train_seed=1")
     ap.add_argument("--out", default="runs", help="root folder for run folders")
     ap.add_argument("overrides", nargs="*", help="key=value overrides, e.g. eval.nominal_trials=50")
     args = ap.parse_args(argv)
@@ -53,6 +58,14 @@ def main(task: str, argv: list[str] | None = None, config_dir: str | os.PathLike
     preset = resolve_preset(args.config, config_dir, task)
     cfg = config_io.load_config(DEFAULTS, preset, [f"task={task}", *args.overrides])
     name = f"gipd_{task}"
+    if args.resume and args.reuse_data:
+        raise ValueError("--resume and --reuse-data exclude each other: --resume reopens a run, "
+                         "--reuse-data starts a new one")
+    if args.reuse_data:
+        if not os.path.isdir(args.reuse_data):
+            raise FileNotFoundError(f"--reuse-data: no run folder {args.reuse_data!r}")
+        from cmpjax.methods.gipd import pipeline
+        pipeline.check_data_reusable(args.reuse_data, cfg)   # before a run folder is made
     if args.resume:
         run_dir = runs.latest_run_dir(args.out, name) if args.resume == "latest" else args.resume
         if not run_dir or not os.path.isdir(run_dir):
@@ -70,6 +83,9 @@ def main(task: str, argv: list[str] | None = None, config_dir: str | os.PathLike
     log = runs.Tee(os.path.join(run_dir, "log.txt"))
     log(f"[gipd] task={task} preset={preset.name} run={run_dir}")
     from cmpjax.methods.gipd import pipeline  # heavy imports after argument errors are reported
+
+    if args.reuse_data:
+        pipeline.reuse_data_stages(args.reuse_data, run_dir, cfg, log)
 
     t0 = time.time()
     pipeline.run_pipeline(cfg, run_dir, runs.Stages(run_dir, log=log), log)

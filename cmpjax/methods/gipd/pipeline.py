@@ -12,7 +12,7 @@
     report     tables (k/n with 95% Wilson intervals), metrics JSON, Fig. 4-style plot
 
 Each stage stores its arrays under ``<run>/data`` and its summary in ``stages.json``; ``--resume``
-skips finished stages. Policies never see the wrench; GIPD uses it only in the executor.
+skips finished stages, and :func:`reuse_data_stages` starts a new run from another's data stages. Policies never see the wrench; GIPD uses it only in the executor.
 """
 from __future__ import annotations
 
@@ -28,6 +28,8 @@ import numpy as np
 from cmpjax.control import admittance, impedance
 from cmpjax.eval import metrics as emetrics
 from cmpjax.eval import tables
+from cmpjax.io import config as config_io
+from cmpjax.io import runs
 from cmpjax.io.runs import atomic_write_json, atomic_write_text
 from cmpjax.learn import train as tr
 from cmpjax.methods.gipd import acp as acp_lib
@@ -36,6 +38,7 @@ from cmpjax.methods.gipd import data as gdata
 from cmpjax.methods.gipd import execution as ex
 from cmpjax.methods.gipd import labels as glabels
 from cmpjax.methods.gipd import policy as gpolicy
+from cmpjax.methods.gipd.defaults import DEFAULTS
 from cmpjax.methods.gipd.episodes import LOG_EVERY, Episodes, from_rollout
 from cmpjax.primitives import gip
 from cmpjax.sim import backends, experts, rollout, sharding
@@ -45,6 +48,13 @@ from cmpjax.sim.tasks import get_task
 SELECTION = {"boxflip": "contact", "mcb": "motion", "lego": "motion"}
 MODE = {"contact": "search", "motion": "progress"}
 CHALLENGING = {"boxflip": "heavy", "mcb": "low_friction", "lego": "diagonal"}
+
+# The data stages (demonstrations, labels, curriculum rollouts, timing classifiers) and their files
+# under <run>/data. A run may reuse another's data stages when its config differs only in keys no
+# data stage reads: TRAINING_KEYS (prefixes), except policy.obs_history (the classifiers' history).
+DATA_STAGES = ("demos", "labels", "curriculum", "timing")
+DATA_FILES = ("demos.npz", "labels.npz", "replay.npz", "curriculum_*.npz", "timing_models.npz")
+TRAINING_KEYS = ("train_seed", "n_threads", "train.", "eval.", "acp.", "dp.", "policy.")
 
 
 class Context:
@@ -66,6 +76,9 @@ class Context:
         self.exec_init, self.executor_fn = ex.make_executor(self.exec_params, cfg["impedance"]["k_rot"],
                                                              self.task.control_dt)
         self.key = jax.random.PRNGKey(int(cfg["seed"]))
+        ts = cfg["train_seed"]
+        self.train_seed = int(cfg["seed"] if ts is None else ts)
+        self.train_key = jax.random.PRNGKey(self.train_seed)
         self._backends: dict = {}
         kind = backends.default_kind() if cfg["backend"] == "auto" else cfg["backend"]
         self.backend_kind = kind
@@ -74,8 +87,11 @@ class Context:
         self.mesh = mesh
         self.device = jax.devices()[0].device_kind
 
-    def key_for(self, name: str) -> jax.Array:
-        return jax.random.fold_in(self.key, sum(ord(c) * 131 ** i for i, c in enumerate(name)) % (2 ** 31))
+    def key_for(self, name: str, train: bool = False) -> jax.Array:
+        """A key named ``name``, from ``seed`` (worlds, data stages) or, with ``train=True``, from
+        ``train_seed`` (network init, validation split, minibatches, diffusion noise)."""
+        base = self.train_key if train else self.key
+        return jax.random.fold_in(base, sum(ord(c) * 131 ** i for i, c in enumerate(name)) % (2 ** 31))
 
     def backend(self, condition: str):
         if condition not in self._backends:
@@ -387,7 +403,7 @@ def _train_cfg(ctx: Context, seed_name: str) -> tr.TrainConfig:
     t = ctx.cfg["train"]
     return tr.TrainConfig(steps=int(t["steps"]), batch_size=int(t["batch_size"]), learning_rate=float(t["lr"]),
                           warmup_steps=int(t["warmup"]), ema_decay=float(t["ema"]),
-                          seed=int(ctx.cfg["seed"]) + len(seed_name), log_every=max(1, int(t["steps"]) // 5),
+                          seed=ctx.train_seed + len(seed_name), log_every=max(1, int(t["steps"]) // 5),
                           eval_every=int(t["val_every"]), ckpt_every=int(t["ckpt_every"]))
 
 
@@ -395,10 +411,10 @@ def stage_train_diffusion(ctx: Context, method: str) -> dict:
     """Train the GIPD (``head="gip"``) or DP (``head="trajectory"``) diffusion policy."""
     head = "gip" if method == "gipd" else "trajectory"
     ds, cfg_gip = _dataset(ctx, "gip" if method == "gipd" else "dp")
-    train_ds, val_ds = gdata.split(ds, 0.2, int(ctx.cfg["seed"]))
+    train_ds, val_ds = gdata.split(ds, 0.2, ctx.train_seed)
     stats = gdata.compute_stats(train_ds)
     pcfg = _policy_config(ctx, head, int(ds.obs.shape[-1]), cfg_gip)
-    pol = gpolicy.init_policy(ctx.key_for("init-" + method), pcfg, stats)
+    pol = gpolicy.init_policy(ctx.key_for("init-" + method, train=True), pcfg, stats)
     ctx.log(f"  [train {method}] {train_ds.size} train / {val_ds.size} val windows")
     state, hist = tr.train(gpolicy.make_loss(pcfg, stats), pol.variables, train_ds, _train_cfg(ctx, method),
                            val_data=val_ds, ckpt_dir=ctx.path(f"ckpt_{method}"),
@@ -464,7 +480,8 @@ def write_report(ctx: Context, results: dict) -> str:
     """Tables II-IV (Markdown), metrics JSON and the Fig. 4-style plot; returns the Markdown."""
     task = ctx.task.name
     cfg = ctx.cfg
-    caption = (f"cmpjax simulation, task {task}, backend {ctx.backend_kind} on {ctx.device}, seed {cfg['seed']}, "
+    seeds = f"seed {cfg['seed']}" + ("" if ctx.train_seed == cfg["seed"] else f" (train seed {ctx.train_seed})")
+    caption = (f"cmpjax simulation, task {task}, backend {ctx.backend_kind} on {ctx.device}, {seeds}, "
                f"{cfg['demos']['n']} expert demos, {cfg['eval']['nominal_trials']} nominal / "
                f"{cfg['eval']['challenging_trials']} challenging trials per method")
     tm = results["timing"]
@@ -491,12 +508,37 @@ def write_report(ctx: Context, results: dict) -> str:
     atomic_write_text(os.path.join(ctx.run_dir, "tables.md"), md)
     atomic_write_json(os.path.join(ctx.run_dir, "metrics.json"),
                       {"task": task, "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg["seed"],
-                       **results})
+                       "train_seed": ctx.train_seed, **results})
     if cfg["eval"]["plot"] and "gipd" in results["eval"]["nominal"]:
         from cmpjax.eval import plots
         eps = Episodes.load(ctx.path("eval_gipd_nominal.npz"))
         plots.gip_rollout_figure(eps, 0, os.path.join(ctx.run_dir, "fig4_gipd_rollout.png"), title=f"GIPD {task}")
     return md
+
+
+def check_data_reusable(src_run: str, cfg: dict) -> None:
+    """Raise ``ValueError`` naming the keys if ``cfg`` differs from ``src_run``'s config in a key
+    one of its data stages read (only ``TRAINING_KEYS`` may differ)."""
+    saved = config_io.merge(DEFAULTS, config_io.load_yaml(os.path.join(src_run, "config.yaml")),
+                            where=f"{src_run}/config.yaml")
+    clash = [k for k in config_io.differences(saved, cfg)
+             if k == "policy.obs_history" or not k.startswith(TRAINING_KEYS)]
+    if clash:
+        raise ValueError(f"cannot reuse the data stages of {src_run}: its config differs in {clash}, "
+                         f"which they depend on (only {', '.join(TRAINING_KEYS)}* may differ)")
+
+
+def reuse_data_stages(src_run: str, run_dir: str, cfg: dict, log: Callable[[str], None] = print) -> None:
+    """Start ``run_dir`` from the finished data stages of ``src_run`` (same task, seed, demos,
+    labels, curriculum and timing settings), so that retraining with another ``train_seed`` or
+    policy setting sees the same data and is evaluated on the same worlds.
+
+    Raises:
+      ValueError: see :func:`check_data_reusable`, or ``src_run`` has not finished its data stages.
+    """
+    check_data_reusable(src_run, cfg)
+    runs.copy_stages(src_run, run_dir, DATA_STAGES, DATA_FILES)
+    log(f"[gipd] reusing stages {', '.join(DATA_STAGES)} of {src_run}")
 
 
 def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = print) -> dict:
