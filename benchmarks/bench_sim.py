@@ -104,6 +104,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small CPU run (< 1 min)")
     ap.add_argument("--backends", default=None, help="comma list of mujoco,mjx (default: mujoco, + mjx on GPU)")
     ap.add_argument("--batches", default=None, help="comma list of batch sizes")
+    ap.add_argument("--scenes", default=None, help="comma list of scenes (default: all)")
     ap.add_argument("--threads", type=int, default=None, help="mujoco backend threads (default: all cores)")
     args = ap.parse_args()
     backends = args.backends.split(",") if args.backends else (["mujoco", "mjx"] if default_kind() == "mjx" else ["mujoco"])
@@ -116,7 +117,13 @@ def main():
     dev = jax.devices()[0]
     out = dict(benchmark="bench_sim", device=getattr(dev, "device_kind", str(dev)), platform=dev.platform,
                cpu_count=os.cpu_count(), quick=args.quick, batches=batches, results=[], baseline={})
-    for name, task in _scenes().items():
+    scenes = _scenes()
+    if args.scenes:
+        unknown = set(args.scenes.split(",")) - set(scenes)
+        if unknown:
+            raise SystemExit(f"unknown scene(s) {sorted(unknown)}; known: {sorted(scenes)}")
+        scenes = {k: v for k, v in scenes.items() if k in args.scenes.split(",")}
+    for name, task in scenes.items():
         base = baseline_steps_per_s(task, 1000 if args.quick else 5000)
         out["baseline"][name] = dict(what="bare single-thread C mj_step loop", steps_per_s=base)
         for kind in backends:

@@ -30,13 +30,20 @@ def test_matrix_functions_match_scipy(x64, rng):
     np.testing.assert_allclose(spd.expm(H), np.stack([sl.expm(h) for h in H]), rtol=1e-12, atol=1e-12)
 
 
-def test_chunked_eigh_path_matches_scipy(x64, rng, monkeypatch):
-    """Batches above the chunk size (GPU solver limit) go through lax.map chunks, with padding."""
-    monkeypatch.setattr(spd, "_EIGH_CHUNK", 4)
-    S = _rand_spd(rng, 10).reshape(2, 5, 3, 3)            # 10 matrices -> 3 chunks, 2 padded
-    np.testing.assert_allclose(spd.sqrtm(S), np.stack([sl.sqrtm(s) for s in S.reshape(-1, 3, 3)]).reshape(S.shape), atol=1e-12)
-    S[1, 4] = -np.eye(3)
-    np.testing.assert_array_equal(spd.is_spd(S), np.arange(10).reshape(2, 5) != 9)
+def test_jacobi_eigh3_matches_lapack_including_degenerate_spectra(x64, rng):
+    """eigh3 (elementwise Jacobi, any batch on any backend) against numpy's LAPACK eigh."""
+    S = _rand_sym(rng, 64)
+    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    S[0], S[1], S[2], S[3] = np.eye(3), np.diag([1.0, 1.0, 2.0]), Q @ np.diag([3.0, 3.0, -1.0]) @ Q.T, 0.0
+    S[4] = Q @ np.diag([1e-8, 1.0, 1e6]) @ Q.T                         # condition number 1e14
+    w, V = spd.eigh3(S.reshape(8, 8, 3, 3))
+    w, V = np.asarray(w).reshape(64, 3), np.asarray(V).reshape(64, 3, 3)
+    ref = np.linalg.eigvalsh(S)
+    np.testing.assert_allclose(w, ref, atol=1e-12 * max(1.0, np.abs(ref).max()))
+    np.testing.assert_allclose(np.swapaxes(V, -1, -2) @ V, np.broadcast_to(np.eye(3), V.shape), atol=1e-13)
+    np.testing.assert_allclose((V * w[:, None, :]) @ np.swapaxes(V, -1, -2), S, atol=1e-9)
+    S[5] = -np.eye(3)
+    assert list(np.asarray(spd.is_spd(S[:6]))) == [True, True, False, False, True, False]
 
 
 def test_exp_log_at_match_scipy(x64, rng):

@@ -1,6 +1,6 @@
 """Symmetric positive-definite matrices S++ (Cartesian stiffness ``K`` [N/m]), shape ``(..., 3, 3)``.
 
-Matrix functions via ``eigh`` (``f(S) = V f(L) V^T``), the affine-invariant Riemannian metric
+Matrix functions via a 3x3 Jacobi ``eigh`` (:func:`eigh3`; ``f(S) = V f(L) V^T``), the affine-invariant Riemannian metric
 (AIRM) exponential/logarithm at a base point (GIPD eq. 10), the AIRM distance (GIPD eq. 17),
 Mandel encoding of a symmetric 3x3 (GIPD eq. 10, ``z_K = Mandel(U)``), a validity check and a
 projection onto S++ with an eigenvalue floor.
@@ -47,29 +47,41 @@ def _sym(name: str, S) -> jnp.ndarray:
     return 0.5 * (S + _t(S))
 
 
-# cuSolver's batched Jacobi eigh (used by XLA for small matrices on GPU) fails with
-# "invalid value" for very large batches; bigger batches are solved in chunks of this size.
-_EIGH_CHUNK = 1 << 16
+# Cyclic Jacobi sweeps of eigh3 (3 rotations each). Convergence is quadratic: on random and
+# degenerate symmetric 3x3s (eigenvalue spread 1e14) the float64 error reaches rounding after 3-4
+# sweeps; 5 leaves a margin.
+_JACOBI_SWEEPS = 5
 
 
-def _eigh(S: jnp.ndarray):
-    """``jnp.linalg.eigh`` of ``(..., 3, 3)`` symmetric matrices, in chunks of ``_EIGH_CHUNK``.
+def eigh3(S: jnp.ndarray, sweeps: int = _JACOBI_SWEEPS):
+    """Eigen-decomposition of symmetric ``(..., 3, 3)`` matrices by cyclic Jacobi rotations.
 
-    Same result as one call (eigh is independent per matrix); the chunking bounds the batch
-    that reaches the GPU solver. Returns eigenvalues ``(..., 3)`` ascending, eigenvectors ``(..., 3, 3)``.
+    Returns eigenvalues ``(..., 3)`` ascending and orthonormal eigenvectors ``(..., 3, 3)`` (columns),
+    like ``jnp.linalg.eigh``. Elementwise arithmetic only, so any batch runs on any backend: the GPU
+    solver that ``jnp.linalg.eigh`` calls (cuSolver batched Jacobi) refused batches of 3x3 matrices
+    on the H100 machine ("invalid value"). Repeated eigenvalues are handled (a rotation with a zero
+    off-diagonal is the identity). Differentiate matrix functions through :func:`_spectral`'s
+    Daleckii-Krein rule, not through this iteration.
     """
-    batch = S.shape[:-2]
-    n = 1
-    for b in batch:
-        n *= b
-    if n <= _EIGH_CHUNK:
-        return jnp.linalg.eigh(S)
-    n_chunks = -(-n // _EIGH_CHUNK)
-    flat = S.reshape((n, 3, 3))
-    pad = jnp.broadcast_to(jnp.eye(3, dtype=S.dtype), (n_chunks * _EIGH_CHUNK - n, 3, 3))
-    chunks = jnp.concatenate([flat, pad]).reshape((n_chunks, _EIGH_CHUNK, 3, 3))
-    w, V = jax.lax.map(jnp.linalg.eigh, chunks)
-    return w.reshape((-1, 3))[:n].reshape(batch + (3,)), V.reshape((-1, 3, 3))[:n].reshape(batch + (3, 3))
+    A = S
+    V = jnp.broadcast_to(jnp.eye(3, dtype=S.dtype), S.shape)
+    tiny = jnp.finfo(S.dtype).tiny
+    for _ in range(sweeps):
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            apq, app, aqq = A[..., p, q], A[..., p, p], A[..., q, q]
+            skip = jnp.abs(apq) <= tiny
+            theta = (aqq - app) / (2.0 * jnp.where(skip, 1.0, apq))
+            t = jnp.sign(theta) / (jnp.abs(theta) + jnp.sqrt(theta * theta + 1.0))
+            t = jnp.where(skip, 0.0, jnp.where(theta == 0, 1.0, t))
+            c = 1.0 / jnp.sqrt(t * t + 1.0)
+            sn = t * c
+            J = jnp.broadcast_to(jnp.eye(3, dtype=S.dtype), S.shape)
+            J = J.at[..., p, p].set(c).at[..., q, q].set(c).at[..., p, q].set(sn).at[..., q, p].set(-sn)
+            A = _t(J) @ A @ J
+            V = V @ J
+    w = jnp.diagonal(A, axis1=-2, axis2=-1)
+    order = jnp.argsort(w, axis=-1)
+    return jnp.take_along_axis(w, order, -1), jnp.take_along_axis(V, order[..., None, :], -1)
 
 
 def _reconstruct(V: jnp.ndarray, fw: jnp.ndarray) -> jnp.ndarray:
@@ -85,13 +97,13 @@ def _spectral(f: Callable, dd: Callable) -> Callable:
 
     @jax.custom_jvp
     def fn(S):
-        w, V = _eigh(S)
+        w, V = eigh3(S)
         return _reconstruct(V, f(w))
 
     @fn.defjvp
     def fn_jvp(primals, tangents):
         (S,), (dS,) = primals, tangents
-        w, V = _eigh(S)
+        w, V = eigh3(S)
         F = dd(w[..., :, None], w[..., None, :])
         dT = _t(V) @ (0.5 * (dS + _t(dS))) @ V
         return _reconstruct(V, f(w)), V @ (F * dT) @ _t(V)
@@ -244,7 +256,7 @@ def is_spd(K, eig_min: float = 0.0, sym_tol: float = 1e-5) -> jnp.ndarray:
     Kf = jnp.where(finite[..., None, None], K, jnp.eye(3, dtype=K.dtype))
     scale = jnp.maximum(1.0, jnp.max(jnp.abs(Kf), axis=(-2, -1)))
     sym = jnp.max(jnp.abs(Kf - _t(Kf)), axis=(-2, -1)) <= sym_tol * scale
-    lam_min = _eigh(0.5 * (Kf + _t(Kf)))[0][..., 0]
+    lam_min = eigh3(0.5 * (Kf + _t(Kf)))[0][..., 0]
     return finite & sym & (lam_min > eig_min)
 
 

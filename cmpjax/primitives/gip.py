@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cmpjax._checks import trailing
+from cmpjax._precision import full_precision
 from cmpjax.geometry import quaternion as quat
 from cmpjax.geometry import sphere, spd
 from cmpjax.primitives import prodmp
@@ -159,6 +160,7 @@ def basis(times, t_b=0.0, config: GIPConfig = GIPConfig()) -> prodmp.ProDMPBasis
     return prodmp.basis(config.prodmp, times, t_b)
 
 
+@full_precision
 def decode_coords_with_basis(params: GIPParams, b: GIPBoundary, B: prodmp.ProDMPBasis, with_velocity=False):
     """Tangent-coordinate trajectory ``X (..., T, 15)`` = ``V(decode(...))`` (GIPD eqs. 8, 11, 14).
 
@@ -175,6 +177,7 @@ def decode_coords(params: GIPParams, b: GIPBoundary, times, config: GIPConfig = 
     return decode_coords_with_basis(params, b, basis(times, b.t, config), with_velocity)
 
 
+@full_precision
 def unvectorize(X, b: GIPBoundary) -> GIPTrajectory:
     """``V^-1``: tangent coordinates ``X (..., T, 15)`` -> :class:`GIPTrajectory` (GIPD eqs. 9-11)."""
     X = trailing("X", X, (DIM,))
@@ -185,6 +188,7 @@ def unvectorize(X, b: GIPBoundary) -> GIPTrajectory:
     return GIPTrajectory(p=p, q=q, K=K, n=n)
 
 
+@full_precision
 def vectorize(traj: GIPTrajectory, b: GIPBoundary):
     """``V(G)`` of GIPD Sec. III-C: ``X (..., T, 15)`` = ``[p, 2 Log(q q0^-1), Mandel(Log_K0 K), Log_n0 n]``."""
     r = quat.log_at(b.q[..., None, :], traj.q)
@@ -212,6 +216,7 @@ def decode(params: GIPParams, b: GIPBoundary, times, config: GIPConfig = GIPConf
     return decode_with_basis(params, b, basis(times, b.t, config))
 
 
+@full_precision
 def fit(traj: GIPTrajectory, b: GIPBoundary, times, config: GIPConfig = GIPConfig(), ridge=0.0) -> GIPParams:
     """Least-squares GIP parameters of a demonstrated horizon in the tangent coordinates.
 

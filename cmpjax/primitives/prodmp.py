@@ -29,6 +29,7 @@ import numpy as np
 from flax import struct
 
 from cmpjax._checks import positive, trailing
+from cmpjax._precision import full_precision
 from cmpjax.primitives import basis as rbf_basis
 from cmpjax.primitives.phase import phase
 
@@ -102,6 +103,7 @@ def forcing_basis(config: ProDMPConfig, times):
     return ab * rbf_basis.forcing_features(s, config.rbf)
 
 
+@full_precision
 def basis(config: ProDMPConfig, times, t_b=0.0) -> ProDMPBasis:
     """Evaluate the ProDMP basis at ``times`` for boundary time ``t_b`` (GIPD eq. 8).
 
@@ -146,6 +148,7 @@ def basis(config: ProDMPConfig, times, t_b=0.0) -> ProDMPBasis:
     return ProDMPBasis(xi1=xi1, xi2=xi2, H=H, dxi1=dxi1, dxi2=dxi2, dH=dH)
 
 
+@full_precision
 def decode_with_basis(b: ProDMPBasis, theta, y_b, ydot_b):
     """Decode positions and velocities from a precomputed basis (GIPD eq. 8).
 
@@ -186,6 +189,7 @@ def decode(config: ProDMPConfig, theta, y_b, ydot_b, times, t_b=0.0):
     return decode_with_basis(basis(config, times, t_b), theta, y_b, ydot_b)
 
 
+@full_precision
 def fit(config: ProDMPConfig, y, times, y_b, ydot_b, t_b=0.0, ridge=0.0):
     """Least-squares ProDMP parameters of a trajectory with a given boundary state.
 
@@ -214,6 +218,7 @@ def fit(config: ProDMPConfig, y, times, y_b, ydot_b, t_b=0.0, ridge=0.0):
     return lstsq_theta(b.H, target, ridge)
 
 
+@full_precision
 def lstsq_theta(H, target, ridge=0.0):
     """``theta (..., D, N+1)`` minimising ``||H theta_d - target_d||`` for ``H (T, N+1)``, target ``(..., T, D)``."""
     U, S, Vt = jnp.linalg.svd(H, full_matrices=False)

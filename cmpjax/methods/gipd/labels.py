@@ -35,6 +35,7 @@ from flax import struct
 
 from cmpjax._checks import positive, trailing
 from cmpjax.geometry import quaternion as quat
+from cmpjax.geometry import spd
 from cmpjax.primitives import gip
 from cmpjax.primitives.dmp import finite_diff
 
@@ -168,7 +169,7 @@ def motion_axis(v, params: LabelParams, mask=None):
     outer = v[..., :, None] * v[..., None, :]
     M, ws = _windowed(outer, window_kernel(params), w)
     M = M / jnp.where(ws > 0, ws, 1.0)[..., None, None]
-    lam, vec = jnp.linalg.eigh(M)
+    lam, vec = spd.eigh3(M)
     lam = jnp.flip(lam, -1)
     m = vec[..., :, -1]
     tr = jnp.sum(lam, -1)
