@@ -3,8 +3,10 @@
 On NVIDIA GPUs XLA runs float32 matmuls with TF32 passes by default (10-bit mantissa). Measured
 on an H100 (``benchmarks/bench_primitives.py``, float32 JAX vs float64 NumPy): the GIP decode's
 states then differed from the float64 reference by up to 24 % (relative); with full precision by
-3e-4, at 0.9-1.0x the throughput. Pose, stiffness and direction references go to a controller, so
-the primitives pin full precision; networks keep the backend default. CPU results are unchanged.
+3e-4, at 0.9-1.0x the throughput. In the same run the dual-quaternion GP's posterior mean for 300
+training poses differed from scikit-learn's by 0.79 (2e-3 on the CPU). Pose, stiffness, direction and wrench references go to a
+controller, so the primitives and the GP pin full precision; networks keep the backend default.
+CPU results are unchanged.
 """
 from __future__ import annotations
 
@@ -22,3 +24,22 @@ def full_precision(fn):
             return fn(*args, **kwargs)
 
     return wrapped
+
+
+def matmul_precisions(fn, *args) -> list:
+    """The ``precision`` of every ``dot_general`` that tracing ``fn(*args)`` produces, nested
+    jaxprs (``custom_jvp``, ``scan``, ``cond``, ``pjit``) included: an audit of what a function
+    really runs at."""
+    def walk(jaxpr):
+        out = []
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                out.append(eqn.params["precision"])
+            for v in eqn.params.values():
+                for sub in (v if isinstance(v, (list, tuple)) else [v]):
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        out.extend(walk(inner))
+        return out
+
+    return walk(jax.make_jaxpr(fn)(*args).jaxpr)

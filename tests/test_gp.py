@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import multivariate_normal
 
+from cmpjax._precision import matmul_precisions
 from cmpjax.learn import gp
 from cmpjax.primitives import basis
 
@@ -172,3 +173,19 @@ def test_bad_input():
         gp.condition(gp.make_hyper(), jnp.zeros((3, 7)), jnp.zeros(3))
     with pytest.raises(ValueError, match="rows"):
         gp.condition(gp.make_hyper(), jnp.tile(jnp.eye(8)[0], (3, 1)), jnp.zeros(4))
+
+
+def test_predict_and_wrench_reconstruction_pin_full_matmul_precision():
+    """On an H100 (TF32 matmuls) the posterior mean for 300 poses differed from scikit-learn's by
+    0.79 (CPU: 2e-3); the GP's matmuls (posterior mean/variance, eq. 17's reconstruction) must run
+    at Precision.HIGHEST whatever the caller's default."""
+    rng = np.random.default_rng(0)
+    X = jnp.asarray(_poses(rng, 5)[2], jnp.float32)
+    Y = jnp.asarray(rng.normal(size=(5, 3)), jnp.float32)
+    hyp = gp.make_hyper()
+    W, s = jnp.asarray(rng.normal(size=(4, 6)), jnp.float32), jnp.linspace(1.0, 0.1, 7)
+    with jax.default_matmul_precision("bfloat16"):
+        for fn, args in ((lambda X, Y: gp.predict(gp.condition(hyp, X, Y), X), (X, Y)),
+                         (lambda W, s: gp.reconstruct_wrench(W, s, basis.RBF(n_basis=4)), (W, s))):
+            prec = matmul_precisions(fn, *args)
+            assert prec and all(p == (jax.lax.Precision.HIGHEST,) * 2 for p in prec), set(map(str, prec))

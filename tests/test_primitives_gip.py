@@ -7,6 +7,7 @@ import pytest
 import scipy.linalg as sla
 from scipy.spatial.transform import Rotation
 
+from cmpjax._precision import matmul_precisions
 from cmpjax.primitives import gip
 
 CFG = gip.GIPConfig(n_basis=6, tau=1.6)
@@ -163,22 +164,6 @@ def test_batched_jit_no_retrace(rng):
         gip.boundary(np.zeros(3), np.zeros(3), np.eye(3), np.array([0, 0, 1.0]))
 
 
-def _dot_precisions(jaxpr):
-    """precision of every dot_general in a closed jaxpr, sub-jaxprs (custom_jvp, scan, ...) included."""
-    out = []
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general":
-            out.append(eqn.params["precision"])
-        for v in eqn.params.values():
-            for sub in (v if isinstance(v, (list, tuple)) else [v]):
-                inner = getattr(sub, "jaxpr", None)
-                if inner is not None and hasattr(inner, "eqns"):
-                    out.extend(_dot_precisions(inner))
-                elif hasattr(sub, "eqns"):
-                    out.extend(_dot_precisions(sub))
-    return out
-
-
 def test_decode_and_fit_pin_full_matmul_precision(rng):
     """GPU TF32 matmuls put the decode 24 % off its float64 reference (H100 benchmark); every
     matmul of decode and fit must carry Precision.HIGHEST, whatever the caller's default."""
@@ -187,5 +172,5 @@ def test_decode_and_fit_pin_full_matmul_precision(rng):
     with jax.default_matmul_precision("bfloat16"):
         for fn, arg in ((lambda P: gip.decode(P, b, times, CFG), P),
                         (lambda tr: gip.fit(tr, b, times, CFG), gip.decode(P, b, times, CFG))):
-            prec = _dot_precisions(jax.make_jaxpr(fn)(arg).jaxpr)
+            prec = matmul_precisions(fn, arg)
             assert prec and all(p == (jax.lax.Precision.HIGHEST,) * 2 for p in prec), set(map(str, prec))

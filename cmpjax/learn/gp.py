@@ -23,6 +23,7 @@ import optax
 from flax import struct
 
 from cmpjax._checks import trailing
+from cmpjax._precision import full_precision
 from cmpjax.geometry import dual_quaternion
 from cmpjax.primitives import basis
 
@@ -128,6 +129,7 @@ def condition(hyper: GPHyper, X, Y) -> GPPosterior:
 
 
 @functools.partial(jax.jit, static_argnames="include_noise")
+@full_precision
 def predict(post: GPPosterior, Xq, include_noise: bool = False):
     """Predictive mean and variance at query poses ``Xq (..., 8)``, DQ-CMP eq. 15.
 
@@ -192,6 +194,7 @@ def fit_hyper(X, Y, init: GPHyper | None = None, steps: int = 200, learning_rate
     return run(init)
 
 
+@full_precision
 def reconstruct_wrench(weights, s, rbf: basis.RBF) -> jnp.ndarray:
     """Wrench profile from (predicted) weights, DQ-CMP eq. 17: ``f(s) = sum_i psi_i(s) w_i / sum_i psi_i(s)``.
 
