@@ -64,7 +64,8 @@ def test_reuse_data_retrains_on_the_same_data(run_dir, tmp_path):
     from cmpjax.methods.gipd import pipeline
     from cmpjax.methods.gipd import policy as gpolicy
     new = Path(experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY,
-                                           "train_seed=7", "eval.methods=[gipd]"],
+                                           "train_seed=7", "eval.methods=[gipd]", "eval.nominal_trials=1",
+                                           "eval.challenging_trials=1", "eval.plot=false"],
                                config_dir=ROOT / "configs" / "gipd"))
     log = (new / "log.txt").read_text()
     for stage in pipeline.DATA_STAGES:

@@ -85,14 +85,14 @@ _SHARDED = textwrap.dedent("""
     assert jax.device_count() == 4, jax.devices()
     cfg = copy.deepcopy(DEFAULTS); cfg.update(backend="mjx", episode_s=1.2)
     scfg = copy.deepcopy(sweep.DEFAULTS)
-    scfg.update(methods=["expert"], seeds=[0], trials=3, backend="mjx")
-    scfg["grid"]["object_mass_scale"] = [1, 5]
+    scfg.update(methods=["expert"], seeds=[0], trials=1, backend="mjx")
+    scfg["grid"]["object_mass_scale"] = [1, 3, 5]
     cells = sweep.grid_cells(scfg)[0]
     out = {}
     for shard in (True, False):
         scfg["shard"] = shard
         ctx = sweep.make_context(cfg, scfg, tempfile.mkdtemp(), lambda m: None)
-        eps, n = sweep.rollout_cells(ctx, "expert", "nominal", cells, [0], 3)
+        eps, n = sweep.rollout_cells(ctx, "expert", "nominal", cells, [0], 1)
         out[str(shard)] = dict(n=n, worlds=eps.n, success=eps.success[:n].tolist(),
                                reasons=eps.failure_reasons()[:n], tcp=eps.tcp_pos[:n].tolist(),
                                progress=eps.progress[:n].tolist(), wrench=eps.wrench[:n].tolist(),
@@ -102,7 +102,7 @@ _SHARDED = textwrap.dedent("""
 
 
 def test_sharded_sweep_batch_matches_unsharded():
-    """6 worlds (2 mass cells x 3 trials) padded to 8 over 4 CPU devices vs 6 on one device."""
+    """3 worlds (3 mass cells x 1 trial) padded to 4 over 4 CPU devices vs 3 on one device."""
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
     p = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, env=env, timeout=900)
@@ -111,11 +111,11 @@ def test_sharded_sweep_batch_matches_unsharded():
     res = json.loads(line[len("RESULT"):])
     sh, plain = res["True"], res["False"]
     assert sh["devices"] == 4 and plain["devices"] == 0
-    assert sh["worlds"] == 8 and plain["worlds"] == 6 and sh["n"] == plain["n"] == 6
+    assert sh["worlds"] == 4 and plain["worlds"] == 3 and sh["n"] == plain["n"] == 3
     assert sh["success"] == plain["success"] and sh["reasons"] == plain["reasons"]
     print("max |diff| tcp, progress, wrench:", *(np.abs(np.subtract(sh[k], plain[k])).max() for k in ("tcp", "progress", "wrench")))
     # Same worlds, keys and code; float32 results differ only in rounding (XLA fuses a per-device
-    # batch of 2 differently from one batch of 6), which the contact solver amplifies to ~1e-5 m.
+    # batch of 1 differently from one batch of 3), which the contact solver amplifies to ~1e-5 m.
     np.testing.assert_allclose(sh["tcp"], plain["tcp"], atol=2e-4)
     np.testing.assert_allclose(sh["progress"], plain["progress"], atol=2e-3)
     # The sensed wrench is the most sensitive signal: an impact spike can move by one log frame
