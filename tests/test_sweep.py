@@ -101,8 +101,12 @@ _SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_sweep_batch_matches_unsharded():
-    """3 worlds (3 mass cells x 1 trial) padded to 4 over 4 CPU devices vs 3 on one device."""
+    """3 worlds (3 mass cells x 1 trial) padded to 4 over 4 CPU devices vs 3 on one device.
+
+    Slow (~3 min of MJX compiles on 2 CPU cores, a fifth of the suite): ``python -m pytest -m slow``.
+    The padding/mesh logic itself is covered by the fast tests above."""
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
     p = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, env=env, timeout=900)
