@@ -1,9 +1,12 @@
 # GPU-machine preset: 64 demonstrations, bigger networks, 6000 training steps, 500 trials per method
-# and condition. Physics on the C engine over 16 host threads (networks, sampler, executor and
-# impedance jitted on the GPU), chosen because it needs no XLA compile of the whole rollout per
-# batch size (mjx benchmark runs of the full sizes timed out on the GPU machine); not yet timed
-# end to end on a GPU. For batched physics on the GPU itself use backend=mjx.
-backend: mujoco
+# and condition, physics batched on the GPU (mjx). Measured on one H100 (2026-12-15): a 1000-world
+# batch of 3 s BoxFlip episodes takes 100-127 s on mjx including its XLA compile, against ~385 s on
+# the C engine over the machine's 16 cores (3.9e3 world control ticks/s), so mjx is ~3.5x faster
+# at this size. Not yet run end to end: expect ~15-20 min (about 10 batched rollouts of 64-500
+# worlds at ~1-2 min each, 3 x 6000 training steps), i.e. two or three back-to-back device calls
+# with RESUME=1 (benchmarks/gpu_gipd_full.sh) while the machine stays warm. backend=mujoco
+# n_threads=16 keeps the physics on the C engine (results differ between backends: see README).
+backend: mjx
 n_threads: 16
 demos:
   n: 64
