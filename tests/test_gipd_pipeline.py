@@ -91,6 +91,10 @@ def test_bad_input_is_named(tmp_path):
         experiment.main("boxflip", ["--config", str(tmp_path / "nope.yaml")], config_dir=ROOT / "configs" / "gipd")
     with pytest.raises(ValueError, match="task must be one of"):
         experiment.main("boxflipp", [])
+    with pytest.raises(ValueError, match="exclude each other"):
+        experiment.main("boxflip", ["--resume", str(tmp_path), "--reuse-data", str(tmp_path)])
+    with pytest.raises(FileNotFoundError, match="--reuse-data: no run folder"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(tmp_path / "nope")])
     with pytest.raises(ValueError, match="policy.chain_rates must be one of"):
         experiment.main("boxflip", ["--out", str(tmp_path), "policy.chain_rates=velocity"],
                         config_dir=ROOT / "configs" / "gipd")
