@@ -1,9 +1,9 @@
 """Symmetric positive-definite matrices S++ (Cartesian stiffness ``K`` [N/m]), shape ``(..., 3, 3)``.
 
-Matrix functions via a 3x3 Jacobi ``eigh`` (:func:`eigh3`; ``f(S) = V f(L) V^T``), the affine-invariant Riemannian metric
-(AIRM) exponential/logarithm at a base point (GIPD eq. 10), the AIRM distance (GIPD eq. 17),
-Mandel encoding of a symmetric 3x3 (GIPD eq. 10, ``z_K = Mandel(U)``), a validity check and a
-projection onto S++ with an eigenvalue floor.
+Matrix functions via a 3x3 Jacobi ``eigh`` (:func:`eigh3`; ``f(S) = V f(L) V^T``), the
+affine-invariant Riemannian metric (AIRM) exponential/logarithm at a base point (GIPD eq. 10), the
+AIRM distance (GIPD eq. 17), Mandel encoding of a symmetric 3x3 (GIPD eq. 10,
+``z_K = Mandel(U)``), a validity check and a projection onto S++ with an eigenvalue floor.
 
 Gradients
 ---------

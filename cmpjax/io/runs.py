@@ -9,8 +9,10 @@ fsync, ``os.replace``), so an interrupted run never leaves a half-written result
 from __future__ import annotations
 
 import datetime as _dt
+import glob
 import json
 import os
+import shutil
 import tempfile
 from typing import Any, Callable
 
@@ -114,8 +116,6 @@ def copy_stages(src_run: str, dst_run: str, names, patterns, subdir: str = "data
       FileNotFoundError: ``src_run`` has no ``stages.json``.
       ValueError: a stage of ``names`` has not finished in ``src_run``.
     """
-    import glob
-    import shutil
     path = os.path.join(src_run, "stages.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{src_run} is not a run folder (no stages.json)")

@@ -12,7 +12,8 @@
     report     tables (k/n with 95% Wilson intervals), metrics JSON, Fig. 4-style plot
 
 Each stage stores its arrays under ``<run>/data`` and its summary in ``stages.json``; ``--resume``
-skips finished stages, and :func:`reuse_data_stages` starts a new run from another's data stages. Policies never see the wrench; GIPD uses it only in the executor.
+skips finished stages, and :func:`reuse_data_stages` starts a new run from another's data stages.
+Policies never see the wrench; GIPD uses it only in the executor.
 """
 from __future__ import annotations
 
