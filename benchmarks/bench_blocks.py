@@ -7,7 +7,7 @@
   jitted lax.scan, against a vectorised NumPy loop over time.
 * CRP (cmpjax.learn.act, Table 2 sizes): deployment inference latency at batch 1 and 4096.
 
-Usage: python benchmarks/bench_blocks.py [--quick]
+Usage: python benchmarks/bench_blocks.py [--quick] [--sections gp,energy_tank,crp_inference]
 """
 from __future__ import annotations
 
@@ -158,6 +158,8 @@ def bench_crp(batches, reps):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes for a < 1 min CPU run")
+    ap.add_argument("--sections", default="gp,energy_tank,crp_inference",
+                    help="comma list of gp, energy_tank, crp_inference (default: all)")
     args = ap.parse_args()
     if args.quick:
         gp_sizes, n_query, tank_batches, T, crp_batches, reps = [6, 100], 256, [1, 256, 16384], 200, [1, 256], 3
@@ -171,12 +173,18 @@ def main():
         "platform": dev.platform,
         "backend": jax.default_backend(),
         "quick": args.quick,
-        "gp": bench_gp(gp_sizes, n_query, n_out=60, reps=reps),            # 10 basis x 6 wrench weights
-        "energy_tank": bench_tank(tank_batches, T, reps),
-        "crp_inference": bench_crp(crp_batches, reps),
         "baselines": {"gp": "sklearn GaussianProcessRegressor(optimizer=None) on a precomputed kernel matrix",
                       "energy_tank": "vectorised NumPy loop over time (same equations)"},
     }
+    run = {"gp": lambda: bench_gp(gp_sizes, n_query, n_out=60, reps=reps),   # 10 basis x 6 wrench weights
+           "energy_tank": lambda: bench_tank(tank_batches, T, reps),
+           "crp_inference": lambda: bench_crp(crp_batches, reps)}
+    sections = args.sections.split(",")
+    unknown = set(sections) - set(run)
+    if unknown:
+        raise SystemExit(f"unknown section(s) {sorted(unknown)}; known: {', '.join(run)}")
+    for name in sections:
+        out[name] = run[name]()
     print(json.dumps(out, indent=1))
 
 

@@ -75,7 +75,8 @@ def _hold_policy(policy_state, obs, key):
     return policy_state, ()
 
 
-def control_ticks_per_s(backend, task, B, ticks) -> float:
+def control_ticks_per_s(backend, task, B, ticks) -> tuple[float, float, int]:
+    """(world control ticks/s, first-call seconds, ticks run): ``ticks`` rounded to whole policy steps."""
     phys = _physics(task, B)
     ticks_per_policy = int(round(task.policy_dt / task.control_dt))
     duration = max(1, round(ticks / ticks_per_policy)) * task.policy_dt
@@ -96,7 +97,7 @@ def control_ticks_per_s(backend, task, B, ticks) -> float:
     t = time.perf_counter()
     jax.block_until_ready(go())
     n_ticks = int(round(duration / task.control_dt))
-    return B * n_ticks / (time.perf_counter() - t), first
+    return B * n_ticks / (time.perf_counter() - t), first, n_ticks
 
 
 def main():
@@ -106,12 +107,16 @@ def main():
     ap.add_argument("--batches", default=None, help="comma list of batch sizes")
     ap.add_argument("--scenes", default=None, help="comma list of scenes (default: all)")
     ap.add_argument("--threads", type=int, default=None, help="mujoco backend threads (default: all cores)")
+    ap.add_argument("--mujoco-ticks", type=int, default=None,
+                    help="world control ticks per mujoco-backend measurement (default 400000, quick 2000); "
+                         "the batch's ticks are cut to fit, never below one policy step")
     args = ap.parse_args()
     backends = args.backends.split(",") if args.backends else (["mujoco", "mjx"] if default_kind() == "mjx" else ["mujoco"])
     if args.batches:
         batches = [int(b) for b in args.batches.split(",")]
     else:
         batches = [1, 32] if args.quick else [1, 16, 256, 1024, 4096, 16384]
+    mujoco_ticks = args.mujoco_ticks or (2_000 if args.quick else 400_000)
     phys_ticks = 20 if args.quick else 50
     loop_ticks = 50 if args.quick else 100
     dev = jax.devices()[0]
@@ -130,14 +135,14 @@ def main():
             kw = dict(n_threads=args.threads) if kind == "mujoco" else {}
             be = make_backend(kind, task, **kw)
             for B in batches:
-                if kind == "mujoco" and B * loop_ticks > (2_000 if args.quick else 400_000):
-                    loop = max(task.physics_substeps, (2_000 if args.quick else 400_000) // B)
+                if kind == "mujoco" and B * loop_ticks > mujoco_ticks:
+                    loop = max(task.physics_substeps, mujoco_ticks // B)
                 else:
                     loop = loop_ticks
                 sps = physics_steps_per_s(be, task, B, max(2, min(phys_ticks, loop)))
-                tps, first = control_ticks_per_s(be, task, B, loop)
+                tps, first, n_ticks = control_ticks_per_s(be, task, B, loop)
                 row = dict(scene=name, backend=kind, batch=B, physics_steps_per_s=sps,
-                           control_ticks_per_s=tps, ratio_physics_vs_baseline=sps / base,
+                           control_ticks_per_s=tps, closed_loop_ticks=n_ticks, ratio_physics_vs_baseline=sps / base,
                            closed_loop_first_call_s=first, substeps=task.physics_substeps,
                            control_dt=task.control_dt)
                 out["results"].append(row)

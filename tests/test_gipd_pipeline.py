@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = ["demos.n=3", "eval.nominal_trials=2",
         "eval.challenging_trials=2", "train.steps=12", "train.warmup=2", "train.val_every=6",
         "train.ckpt_every=6", "train.batch_size=16", "timing.steps=10", "timing.stages=2",
-        "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8"]
+        "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "select.trials=1"]
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +43,26 @@ def test_outputs_written(run_dir):
     assert len(re.findall(r"\d/2 \[\d\.\d\d, \d\.\d\d\]", md)) == 6  # k/n [Wilson 95%] per cell
 
 
+def test_checkpoint_selection(run_dir):
+    """Every method's checkpoints (steps 6 and 12) ran the validation worlds; the saved policy is the
+    EMA of the best one (ties: the later), read back from the orbax checkpoint itself."""
+    import jax
+    import numpy as np
+    from cmpjax.io import checkpoints
+    m = json.loads((run_dir / "metrics.json").read_text())
+    for method in ("gipd", "acp", "dp"):
+        r = m["select"][method]
+        assert r["n"] == 1 and set(r["candidates"]) == {"6", "12"}
+        assert all(0 <= v <= 1 for v in r["candidates"].values())
+        best = max(r["candidates"].items(), key=lambda kv: (kv[1], int(kv[0])))[0]
+        assert r["selected_step"] == int(best)
+        ema = checkpoints.Manager(str(run_dir / "data" / f"ckpt_{method}"), keep=None).restore(int(best))[0]
+        saved = checkpoints.restore(str(run_dir / "data" / f"policy_{method}"))[0]["variables"]
+        a, b = jax.tree_util.tree_leaves(ema["ema_params"]), jax.tree_util.tree_leaves(saved)
+        assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert "Checkpoint selection" in (run_dir / "tables.md").read_text()
+
+
 def test_resume_reuses_stages(run_dir, capsys):
     before = json.loads((run_dir / "stages.json").read_text())
     experiment.main("boxflip", ["--resume", str(run_dir)], config_dir=ROOT / "configs" / "gipd")
@@ -64,7 +84,7 @@ def test_reuse_data_retrains_on_the_same_data(run_dir, tmp_path):
     from cmpjax.methods.gipd import pipeline
     from cmpjax.methods.gipd import policy as gpolicy
     new = Path(experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY,
-                                           "train_seed=7", "eval.methods=[gipd]", "eval.nominal_trials=1",
+                                           "train_seed=7", "select.trials=0", "eval.methods=[gipd]", "eval.nominal_trials=1",
                                            "eval.challenging_trials=1", "eval.plot=false"],
                                config_dir=ROOT / "configs" / "gipd"))
     log = (new / "log.txt").read_text()

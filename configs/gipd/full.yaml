@@ -1,18 +1,23 @@
-# GPU-machine preset: 64 demonstrations, bigger networks, 6000 training steps, 500 trials per method
-# and condition, physics batched on the GPU (mjx). Measured on one H100 (2026-12-15): a 1000-world
-# batch of 3 s BoxFlip episodes takes 100-127 s on mjx including its XLA compile. The C engine over
-# that machine's 16 cores ran 3.9e3 world control ticks/s at batch 256, i.e. ~385 s for the same
-# 1000 x 1500 ticks (estimated from that rate, not run), so mjx is ~3.5x faster at this size. Not yet run end to end: expect ~15-20 min (about 10 batched rollouts of 64-500
-# worlds at ~1-2 min each, 3 x 6000 training steps), i.e. two or three back-to-back device calls
-# with RESUME=1 (benchmarks/gpu_gipd_full.sh) while the machine stays warm. backend=mujoco
-# n_threads=16 keeps the physics on the C engine (results differ between backends: see README).
+# GPU-machine preset: 64 demonstrations, bigger networks, 500 trials per method and condition, physics
+# batched on the GPU (mjx). backend=mujoco n_threads=16 keeps the physics on the C engine (results
+# differ between backends: see README).
+# Measured on one H200 (2026-12-15, benchmarks/gpu_gipd_full.sh): every 64-world rollout of the data
+# stages took 84-91 s (mostly its XLA compile), the data stages 400 s in all; GIPD training at 6000
+# steps took 425 s (26 ms/step once compiled, plus validation and checkpoint writes), and its held-out
+# loss bottomed out at 1500-2000 steps (0.0126) and rose to 0.0184 by 6000, hence 2000 steps here.
+# Not yet run end to end. Expected: data ~400 s, training ~3 x 150 s, evaluation 6 x ~100 s (one
+# compile per method and condition) -> ~25 min, i.e. three back-to-back device calls with RESUME=1.
 backend: mjx
 n_threads: 16
 demos:
   n: 64
 train:
-  steps: 6000
+  steps: 2000
   batch_size: 256
+  ckpt_every: 1000
+select:
+  trials: 0             # on mjx each candidate checkpoint costs one more compile (~80 s): select.trials=50
+                        # adds ~8 min (3 methods x 2 candidates)
 timing:
   steps: 2000
 policy:

@@ -45,6 +45,11 @@ DEFAULTS = {
         "val_every": 500,
         "ckpt_every": 500,
     },
+    "select": {                 # checkpoint choice by closed-loop success (the denoising loss does not predict it)
+        "trials": 10,           # nominal validation worlds per candidate (own key, never the evaluation
+                                # worlds); 0 keeps the final weights
+        "candidates": 3,        # the last this many checkpoints (every train.ckpt_every steps) compete
+    },
     "timing": {                 # A_i / Z_i classifiers and the curriculum (GIPD Sec. III-A)
         "steps": 600,
         "stages": 3,            # replay (M0 labels) + 2 autonomous stages (Nice Try, Successful)

@@ -29,6 +29,7 @@ import numpy as np
 from cmpjax.control import admittance, impedance
 from cmpjax.eval import metrics as emetrics
 from cmpjax.eval import tables
+from cmpjax.io import checkpoints
 from cmpjax.io import config as config_io
 from cmpjax.io import runs
 from cmpjax.io.runs import atomic_write_json, atomic_write_text
@@ -55,7 +56,7 @@ CHALLENGING = {"boxflip": "heavy", "mcb": "low_friction", "lego": "diagonal"}
 # data stage reads: TRAINING_KEYS (prefixes), except policy.obs_history (the classifiers' history).
 DATA_STAGES = ("demos", "labels", "curriculum", "timing")
 DATA_FILES = ("demos.npz", "labels.npz", "replay.npz", "curriculum_*.npz", "timing_models.npz")
-TRAINING_KEYS = ("train_seed", "n_threads", "train.", "eval.", "acp.", "dp.", "policy.")
+TRAINING_KEYS = ("train_seed", "n_threads", "train.", "select.", "eval.", "acp.", "dp.", "policy.")
 
 
 class Context:
@@ -104,14 +105,15 @@ class Context:
         return os.path.join(self.data_dir, name)
 
     def run(self, condition, physics, policy_fn, policy_state0, executor_fn=None, executor_state0=None,
-            label="rollout") -> Episodes:
-        """One batched closed-loop rollout -> :class:`Episodes` (log at 50 Hz)."""
+            label="rollout", key_name: str | None = None) -> Episodes:
+        """One batched closed-loop rollout -> :class:`Episodes` (log at 50 Hz). Its key (policy and
+        sensor noise) is ``key_for(key_name or label)``."""
         B = int(physics.qpos0.shape[0])
         t0 = time.time()
         es0 = _batched(self.exec_init(), B) if executor_state0 is None else executor_state0
         physics, policy_state0, es0 = sharding.shard_worlds((physics, policy_state0, es0), self.mesh, B)
         res = rollout.rollout(self.backend(condition), self.task, physics, policy_fn,
-                              executor_fn or self.executor_fn, key=self.key_for(label),
+                              executor_fn or self.executor_fn, key=self.key_for(key_name or label),
                               impedance_params=self.imp, policy_state0=policy_state0, executor_state0=es0,
                               states_batched=True, log_every=LOG_EVERY, duration_s=self.cfg["episode_s"])
         eps = from_rollout(res, LOG_EVERY * self.task.control_dt, self.ticks // LOG_EVERY)
@@ -405,7 +407,8 @@ def _train_cfg(ctx: Context, seed_name: str) -> tr.TrainConfig:
     return tr.TrainConfig(steps=int(t["steps"]), batch_size=int(t["batch_size"]), learning_rate=float(t["lr"]),
                           warmup_steps=int(t["warmup"]), ema_decay=float(t["ema"]),
                           seed=ctx.train_seed + len(seed_name), log_every=max(1, int(t["steps"]) // 5),
-                          eval_every=int(t["val_every"]), ckpt_every=int(t["ckpt_every"]))
+                          eval_every=int(t["val_every"]), ckpt_every=int(t["ckpt_every"]),
+                          keep=max(3, int(ctx.cfg["select"]["candidates"])))
 
 
 def stage_train_diffusion(ctx: Context, method: str) -> dict:
@@ -433,14 +436,32 @@ def _n0(ctx: Context) -> np.ndarray:
     return n / np.linalg.norm(n)
 
 
-def method_policy(ctx: Context, method: str, B: int):
-    """(policy_fn, policy_state0, executor_fn or None, executor_state0 or None) of a trained method."""
+def load_method(ctx: Context, method: str):
+    """The saved trained model of ``method``: a ``gipd.policy.Policy`` (gipd, dp) or an ``ACPModel``."""
+    if method in ("gipd", "dp"):
+        return gpolicy.load_policy(ctx.path(f"policy_{method}"))[0]
+    if method == "acp":
+        return acp_lib.load(ctx.path("policy_acp"))
+    raise ValueError(f"unknown method {method!r}; known: gipd, dp, acp")
+
+
+def _save_method(ctx: Context, method: str, model) -> None:
+    if method == "acp":
+        acp_lib.save(ctx.path("policy_acp"), model)
+    else:
+        gpolicy.save_policy(ctx.path(f"policy_{method}"), model)
+
+
+def method_policy(ctx: Context, method: str, B: int, model=None):
+    """(policy_fn, policy_state0, executor_fn or None, executor_state0 or None) of a trained method
+    for ``B`` worlds; ``model`` (see :func:`load_method`) defaults to the saved one."""
+    model = load_method(ctx, method) if model is None else model
     h_o = int(ctx.cfg["policy"]["obs_history"])
     obs_dim = Episodes.load(ctx.path("demos.npz")).obs.shape[-1]
     n0 = jnp.asarray(_n0(ctx), jnp.float32)
     k_ref = float(ctx.cfg["policy"]["k_ref"])
     if method in ("gipd", "dp"):
-        pol, _ = gpolicy.load_policy(ctx.path(f"policy_{method}"))
+        pol = model
         if method == "gipd":
             a_model, z_model = load_timing(ctx.path("timing_models.npz"), obs_dim, h_o)
             K0 = ctx.cfg["labels"]["k_perp"] / k_ref * jnp.eye(3)
@@ -451,17 +472,53 @@ def method_policy(ctx: Context, method: str, B: int):
             fn = ex.dp_policy(ctx.task, pol, ctx.ticks, ctx.task.control_dt, ctx.cfg["dp"]["stiffness"])
         ps0 = _batched(ex.init_boundary_state(h_o, obs_dim, K0, n0), B)
         return fn, ps0, None, None
-    if method == "acp":
-        model = acp_lib.load(ctx.path("policy_acp"))
-        init, fn = acp_lib.make_executor(model, ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"], ctx.task)
-        return _hold, jnp.zeros((B,)), fn, _batched(init(), B)
-    raise ValueError(f"unknown method {method!r}; known: gipd, dp, acp")
+    init, fn = acp_lib.make_executor(model, ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"], ctx.task)
+    return _hold, jnp.zeros((B,)), fn, _batched(init(), B)
 
 
 def stage_train_acp(ctx: Context) -> dict:
     """ACP baseline on the initial demonstrations (GIPD Sec. IV-A/C)."""
     demos = Episodes.load(ctx.path("demos.npz"))
     return acp_lib.train_on_demos(ctx, demos, _train_cfg(ctx, "acp"))
+
+
+def stage_select(ctx: Context, method: str) -> dict:
+    """Checkpoint choice by closed-loop success on validation worlds.
+
+    The last ``select.candidates`` checkpoints of ``method`` (their EMA weights, one every
+    ``train.ckpt_every`` steps) each run the same ``select.trials`` nominal worlds (key
+    ``select-nominal``, not the evaluation worlds' key) with the same rollout noise; the most
+    successful (ties: the later step) is saved as the method's policy. The evaluation worlds and
+    the challenging condition are never looked at. (One rollout per candidate: combining them in
+    one batch through a per-world ``lax.switch`` ran ~4x slower per world on CPU.)
+
+    Returns:
+      ``{"n", "selected_step", "candidates": {step: successes}}``; ``selected_step`` is None (and the
+      final weights stay) when ``select.trials`` is 0.
+    """
+    n, n_cand = int(ctx.cfg["select"]["trials"]), int(ctx.cfg["select"]["candidates"])
+    if n < 0 or n_cand < 1:
+        raise ValueError(f"select.trials must be >= 0 and select.candidates >= 1, got {n} and {n_cand}")
+    if n == 0:
+        return {"n": 0, "selected_step": None, "candidates": {}}
+    model = load_method(ctx, method)
+    mgr = checkpoints.Manager(ctx.path(f"ckpt_{method}"), keep=None)
+    steps = mgr.all_steps()[-n_cand:]
+    physics = ctx.task.sample_physics(ctx.key_for("select-nominal"), n, "nominal")
+    scores, best = {}, None
+    for s in steps:
+        cand = model.replace(variables=jax.tree_util.tree_map(lambda r, v: jnp.asarray(r, v.dtype),
+                                                              mgr.restore(s)[0]["ema_params"], model.variables))
+        fn, ps0, exec_fn, es0 = method_policy(ctx, method, n, cand)
+        eps = ctx.run("nominal", physics, fn, ps0, exec_fn, es0, label=f"select {method} step {s}",
+                      key_name=f"select {method}")
+        scores[s] = int(eps.success.sum())
+        if best is None or scores[s] >= scores[best[0]]:
+            best = (s, cand)
+    mgr.close()
+    _save_method(ctx, method, best[1])
+    ctx.log(f"  [select {method}] step {best[0]} selected ({scores[best[0]]}/{n} validation successes)")
+    return {"n": n, "selected_step": int(best[0]), "candidates": {str(s): v for s, v in scores.items()}}
 
 
 def stage_eval(ctx: Context, method: str, condition: str, n: int) -> dict:
@@ -497,6 +554,11 @@ def write_report(ctx: Context, results: dict) -> str:
         ["Method", "Condition", "Outcomes"],
         [[names[m], c, ", ".join(f"{k}: {v}" for k, v in sorted(r["reasons"].items()))]
          for c in ("nominal", "challenging") for m, r in results["eval"][c].items()])
+    sel = results.get("select", {})
+    picked = tables.markdown_table(
+        ["Method", "Validation successes per checkpoint step", "Selected step"],
+        [[names[m], ", ".join(f"{k}: {v}/{r['n']}" for k, v in r["candidates"].items()) or "-",
+          "final" if r["selected_step"] is None else str(r["selected_step"])] for m, r in sel.items()])
     md = "\n".join([
         f"# GIPD {task}: results\n",
         f"### Table II: episode-grouped agreement of the timing predictors with curriculum labels\n\n{t2}\n\n_{caption}_\n",
@@ -504,6 +566,7 @@ def write_report(ctx: Context, results: dict) -> str:
         tables.success_table(f"Table IV: challenging-condition task success ({CHALLENGING[task]})", chall, [task],
                              caption),
         f"### Per-trial outcomes\n\n{reasons}\n",
+        f"### Checkpoint selection (nominal validation worlds, not the evaluation worlds)\n\n{picked}\n",
         f"### Curriculum\n\n```json\n{json.dumps(results['curriculum'], indent=1)}\n```\n",
     ])
     atomic_write_text(os.path.join(ctx.run_dir, "tables.md"), md)
@@ -562,10 +625,11 @@ def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = p
     unknown = set(methods) - {"gipd", "dp", "acp"}
     if unknown:
         raise ValueError(f"eval.methods has unknown entries {sorted(unknown)}; known: gipd, acp, dp")
-    results["train"] = {}
+    results["train"], results["select"] = {}, {}
     for m in methods:
         fn = (lambda: stage_train_acp(ctx)) if m == "acp" else (lambda m=m: stage_train_diffusion(ctx, m))
         results["train"][m] = step(f"train_{m}", fn)
+        results["select"][m] = step(f"select_{m}", lambda m=m: stage_select(ctx, m))
     results["eval"] = {"nominal": {}, "challenging": {}}
     for cond, n in (("nominal", cfg["eval"]["nominal_trials"]), ("challenging", cfg["eval"]["challenging_trials"])):
         for m in methods:

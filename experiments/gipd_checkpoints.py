@@ -1,0 +1,61 @@
+"""Diagnostic: how much the checkpoint choice matters. Evaluates EVERY kept checkpoint of each
+trained method of a finished GIPD run on that run's own evaluation worlds (same keys as its
+Tables III-IV) and writes ``checkpoints.json`` into the run folder.
+
+This looks at the evaluation worlds, so it must never be used to choose a checkpoint (the
+pipeline's ``select`` stage chooses on validation worlds); it measures what a choice costs.
+
+    python experiments/gipd_checkpoints.py runs/gipd_boxflip/<ts> [--methods gipd,acp] [--nominal 50] [--challenging 20]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+
+import jax
+import jax.numpy as jnp
+
+from cmpjax.io import checkpoints, runs
+from cmpjax.io import config as config_io
+from cmpjax.methods.gipd import pipeline
+from cmpjax.methods.gipd.defaults import DEFAULTS
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir")
+    ap.add_argument("--methods", default=None, help="comma list (default: the run's eval.methods)")
+    ap.add_argument("--nominal", type=int, default=None, help="nominal trials (default: the run's)")
+    ap.add_argument("--challenging", type=int, default=None, help="challenging trials (default: the run's)")
+    args = ap.parse_args(argv)
+    cfg_path = os.path.join(args.run_dir, "config.yaml")
+    if not os.path.isfile(cfg_path):
+        raise SystemExit(f"no run folder {args.run_dir!r} (missing config.yaml)")
+    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(cfg_path), where=cfg_path)
+    ctx = pipeline.Context(cfg, args.run_dir, print)
+    methods = args.methods.split(",") if args.methods else list(cfg["eval"]["methods"])
+    conds = [("nominal", args.nominal or int(cfg["eval"]["nominal_trials"])),
+             (pipeline.CHALLENGING[ctx.task.name], args.challenging or int(cfg["eval"]["challenging_trials"]))]
+    out = {"run": os.path.abspath(args.run_dir), "methods": {}}
+    for method in methods:
+        model = pipeline.load_method(ctx, method)
+        mgr = checkpoints.Manager(ctx.path(f"ckpt_{method}"), keep=None)
+        rows = {}
+        for step in mgr.all_steps():
+            cand = model.replace(variables=jax.tree_util.tree_map(
+                lambda r, v: jnp.asarray(r, v.dtype), mgr.restore(step)[0]["ema_params"], model.variables))
+            rows[str(step)] = {}
+            for cond, n in conds:
+                physics = ctx.task.sample_physics(ctx.key_for(f"eval-{cond}"), n, cond)
+                fn, ps0, exec_fn, es0 = pipeline.method_policy(ctx, method, n, cand)
+                eps = ctx.run(cond, physics, fn, ps0, exec_fn, es0, label=f"eval {method} {cond}")
+                rows[str(step)][cond] = {"success": int(eps.success.sum()), "n": n}
+            print(f"[checkpoints] {method} step {step}: {rows[str(step)]}", flush=True)
+        mgr.close()
+        out["methods"][method] = rows
+    runs.atomic_write_json(os.path.join(args.run_dir, "checkpoints.json"), out)
+    return out
+
+
+if __name__ == "__main__":
+    main()
