@@ -29,6 +29,8 @@ Forces are the calibrated base-frame reaction the environment exerts on the tool
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -337,7 +339,18 @@ def horizon_targets(p, q, K, n, dt: float, horizon: int, labels: Labels = None, 
     positive("dt", dt)
     if config is None:
         config = gip.GIPConfig(tau=(H - 1) * float(dt))
-    starts = jnp.arange(0, T - H + 1, int(stride))
+    tg = _horizon_targets(p, q, K, n, float(dt), H, int(stride), config, float(ridge))
+    if labels is not None:
+        idx = tg.starts[:, None] + jnp.arange(H)[None, :]
+        tg = tg.replace(nu=labels.nu[idx], gamma=labels.gamma[idx])
+    return tg
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "H", "stride", "config", "ridge"))
+def _horizon_targets(p, q, K, n, dt, H, stride, config, ridge) -> HorizonTargets:
+    """Jitted body of :func:`horizon_targets` (inputs checked there; ``nu``/``gamma`` ones)."""
+    T = p.shape[-2]
+    starts = jnp.arange(0, T - H + 1, stride)
     idx = starts[:, None] + jnp.arange(H)[None, :]
     pdot = finite_diff(p, dt)
     Kdot = jnp.gradient(K, dt, axis=-3)
@@ -352,7 +365,5 @@ def horizon_targets(p, q, K, n, dt: float, horizon: int, labels: Labels = None, 
     X0 = gip.decode_coords(params, b, times, config)
     X_demo = gip.vectorize(traj, b)
     ones = jnp.ones(idx.shape, p.dtype)
-    nu = ones if labels is None else labels.nu[idx]
-    gamma = ones if labels is None else labels.gamma[idx]
-    return HorizonTargets(X0=X0, params=params, boundary=b, X_demo=X_demo, nu=nu, gamma=gamma,
+    return HorizonTargets(X0=X0, params=params, boundary=b, X_demo=X_demo, nu=ones, gamma=ones,
                           starts=starts)
