@@ -12,9 +12,6 @@ from __future__ import annotations
 import argparse
 import os
 
-import jax
-import jax.numpy as jnp
-
 from cmpjax.io import checkpoints, runs
 from cmpjax.io import config as config_io
 from cmpjax.methods.gipd import pipeline
@@ -25,8 +22,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir")
     ap.add_argument("--methods", default=None, help="comma list (default: the run's eval.methods)")
-    ap.add_argument("--nominal", type=int, default=None, help="nominal trials (default: the run's)")
-    ap.add_argument("--challenging", type=int, default=None, help="challenging trials (default: the run's)")
+    ap.add_argument("--nominal", type=int, default=None, help="nominal trials (default: the run's; 0 skips)")
+    ap.add_argument("--challenging", type=int, default=None, help="challenging trials (default: the run's; 0 skips)")
     args = ap.parse_args(argv)
     cfg_path = os.path.join(args.run_dir, "config.yaml")
     if not os.path.isfile(cfg_path):
@@ -34,16 +31,17 @@ def main(argv=None) -> dict:
     cfg = config_io.merge(DEFAULTS, config_io.load_yaml(cfg_path), where=cfg_path)
     ctx = pipeline.Context(cfg, args.run_dir, print)
     methods = args.methods.split(",") if args.methods else list(cfg["eval"]["methods"])
-    conds = [("nominal", args.nominal or int(cfg["eval"]["nominal_trials"])),
-             (pipeline.CHALLENGING[ctx.task.name], args.challenging or int(cfg["eval"]["challenging_trials"]))]
+    pick = lambda given, key: int(cfg["eval"][key]) if given is None else given
+    conds = [(c, n) for c, n in (("nominal", pick(args.nominal, "nominal_trials")),
+                                 (pipeline.CHALLENGING[ctx.task.name], pick(args.challenging, "challenging_trials")))
+             if n > 0]
     out = {"run": os.path.abspath(args.run_dir), "methods": {}}
     for method in methods:
         model = pipeline.load_method(ctx, method)
         mgr = checkpoints.Manager(ctx.path(f"ckpt_{method}"), keep=None)
         rows = {}
         for step in mgr.all_steps():
-            cand = model.replace(variables=jax.tree_util.tree_map(
-                lambda r, v: jnp.asarray(r, v.dtype), mgr.restore(step)[0]["ema_params"], model.variables))
+            cand = pipeline.checkpoint_model(model, mgr, step)
             rows[str(step)] = {}
             for cond, n in conds:
                 physics = ctx.task.sample_physics(ctx.key_for(f"eval-{cond}"), n, cond)

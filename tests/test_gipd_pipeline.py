@@ -63,6 +63,21 @@ def test_checkpoint_selection(run_dir):
     assert "Checkpoint selection" in (run_dir / "tables.md").read_text()
 
 
+def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
+    """experiments/gipd_checkpoints.py re-evaluates every checkpoint on the run's evaluation worlds;
+    the selected checkpoint reproduces the run's own Table III cell exactly (same worlds, keys)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("gipd_checkpoints", ROOT / "experiments" / "gipd_checkpoints.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.main([str(run_dir), "--methods", "gipd", "--challenging", "0"])
+    m = json.loads((run_dir / "metrics.json").read_text())
+    rows = out["methods"]["gipd"]
+    assert set(rows) == {"6", "12"} and json.loads((run_dir / "checkpoints.json").read_text()) == out
+    assert rows[str(m["select"]["gipd"]["selected_step"])]["nominal"] == {
+        "success": m["eval"]["nominal"]["gipd"]["success"], "n": 2}
+
+
 def test_resume_reuses_stages(run_dir, capsys):
     before = json.loads((run_dir / "stages.json").read_text())
     experiment.main("boxflip", ["--resume", str(run_dir)], config_dir=ROOT / "configs" / "gipd")

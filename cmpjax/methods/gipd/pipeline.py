@@ -445,6 +445,12 @@ def load_method(ctx: Context, method: str):
     raise ValueError(f"unknown method {method!r}; known: gipd, dp, acp")
 
 
+def checkpoint_model(model, mgr: checkpoints.Manager, step: int):
+    """``model`` (see :func:`load_method`) with the EMA weights of training checkpoint ``step``."""
+    raw = mgr.restore(int(step))[0]["ema_params"]
+    return model.replace(variables=jax.tree_util.tree_map(lambda r, v: jnp.asarray(r, v.dtype), raw, model.variables))
+
+
 def _save_method(ctx: Context, method: str, model) -> None:
     if method == "acp":
         acp_lib.save(ctx.path("policy_acp"), model)
@@ -507,8 +513,7 @@ def stage_select(ctx: Context, method: str) -> dict:
     physics = ctx.task.sample_physics(ctx.key_for("select-nominal"), n, "nominal")
     scores, best = {}, None
     for s in steps:
-        cand = model.replace(variables=jax.tree_util.tree_map(lambda r, v: jnp.asarray(r, v.dtype),
-                                                              mgr.restore(s)[0]["ema_params"], model.variables))
+        cand = checkpoint_model(model, mgr, s)
         fn, ps0, exec_fn, es0 = method_policy(ctx, method, n, cand)
         eps = ctx.run("nominal", physics, fn, ps0, exec_fn, es0, label=f"select {method} step {s}",
                       key_name=f"select {method}")
