@@ -174,3 +174,15 @@ def test_sweep_cli_over_trained_run(run_dir):
     assert (d / "log.txt").read_text().count("[resume]") == 2
     with pytest.raises(ValueError, match="unknown config key .grid.mass."):
         sweep.main([f"run={run_dir}", "grid.mass=[1]"], config_dir=cfg_dir)
+
+
+def test_unknown_method_is_named(run_dir):
+    from cmpjax.io import config as config_io
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.defaults import DEFAULTS
+    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(str(run_dir / "config.yaml")))
+    ctx = pipeline.Context(cfg, str(run_dir), print)
+    with pytest.raises(ValueError, match="unknown method 'bc'"):
+        pipeline.method_policy(ctx, "bc", 2, model=object())
+    with pytest.raises(ValueError, match="unknown method 'bc'"):
+        pipeline.load_method(ctx, "bc")

@@ -461,6 +461,8 @@ def _save_method(ctx: Context, method: str, model) -> None:
 def method_policy(ctx: Context, method: str, B: int, model=None):
     """(policy_fn, policy_state0, executor_fn or None, executor_state0 or None) of a trained method
     for ``B`` worlds; ``model`` (see :func:`load_method`) defaults to the saved one."""
+    if method not in ("gipd", "dp", "acp"):
+        raise ValueError(f"unknown method {method!r}; known: gipd, dp, acp")
     model = load_method(ctx, method) if model is None else model
     h_o = int(ctx.cfg["policy"]["obs_history"])
     obs_dim = Episodes.load(ctx.path("demos.npz")).obs.shape[-1]
