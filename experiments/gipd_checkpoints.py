@@ -44,9 +44,7 @@ def main(argv=None) -> dict:
             cand = pipeline.checkpoint_model(model, mgr, step)
             rows[str(step)] = {}
             for cond, n in conds:
-                physics = ctx.task.sample_physics(ctx.key_for(f"eval-{cond}"), n, cond)
-                fn, ps0, exec_fn, es0 = pipeline.method_policy(ctx, method, n, cand)
-                eps = ctx.run(cond, physics, fn, ps0, exec_fn, es0, label=f"eval {method} {cond}")
+                eps = pipeline.evaluate(ctx, method, cond, n, cand)
                 rows[str(step)][cond] = {"success": int(eps.success.sum()), "n": n}
             print(f"[checkpoints] {method} step {step}: {rows[str(step)]}", flush=True)
         mgr.close()

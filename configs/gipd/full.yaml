@@ -2,10 +2,10 @@
 # batched on the GPU (mjx). backend=mujoco n_threads=16 keeps the physics on the C engine (results
 # differ between backends: see README).
 # Measured on one H200 (2026-12-15, benchmarks/gpu_gipd_full.sh): every 64-world rollout of the data
-# stages took 84-91 s (mostly its XLA compile), the data stages 400 s in all. The GIPD training stage
-# at 6000 steps took 425 s: ~195 s of steps (26 ms/step once compiled) and ~230 s of dataset
-# building, compiles, validation and saving. Its held-out loss bottomed out at 1500-2000 steps
-# (0.0126) and rose to 0.0184 by 6000, hence 2000 steps here.
+# stages took 84-91 s including its XLA compile (not timed apart), the data stages 400 s in all. The
+# GIPD training stage at 6000 steps took 425 s: ~195 s of steps by the logged 26 ms/step, the rest
+# dataset building, compiles, validation and saving. Its held-out loss bottomed out at 1500-2000
+# steps (0.0126) and rose to 0.0184 by 6000, hence 2000 steps here.
 # Not yet run end to end. Expected: data ~400 s, training 3 x ~300 s, evaluation 6 x ~100 s (one
 # compile per method and condition): ~30 min, i.e. four back-to-back device calls with RESUME=1.
 backend: mjx
@@ -17,8 +17,8 @@ train:
   batch_size: 256
   ckpt_every: 1000
 select:
-  trials: 0             # on mjx each candidate checkpoint costs one more compile (~80 s): select.trials=50
-                        # adds ~8 min (3 methods x 2 candidates)
+  trials: 0             # on mjx each candidate checkpoint costs one more rollout compile (~80 s, an
+                        # estimate from the rollouts above): select.trials=50 adds ~8 min (3 methods x 2)
 timing:
   steps: 2000
 policy:

@@ -528,12 +528,17 @@ def stage_select(ctx: Context, method: str) -> dict:
     return {"n": n, "selected_step": int(best[0]), "candidates": {str(s): v for s, v in scores.items()}}
 
 
+def evaluate(ctx: Context, method: str, condition: str, n: int, model=None) -> Episodes:
+    """The evaluation rollout of Tables III-IV: the first ``n`` worlds of ``condition``'s evaluation
+    key with ``method`` (``model`` defaults to the saved policy; see :func:`load_method`)."""
+    physics = ctx.task.sample_physics(ctx.key_for(f"eval-{condition}"), n, condition)
+    fn, ps0, exec_fn, es0 = method_policy(ctx, method, n, model)
+    return ctx.run(condition, physics, fn, ps0, exec_fn, es0, label=f"eval {method} {condition}")
+
+
 def stage_eval(ctx: Context, method: str, condition: str, n: int) -> dict:
     """``n`` fresh worlds of ``condition`` with a fixed, trained method."""
-    task = ctx.task
-    physics = task.sample_physics(ctx.key_for(f"eval-{condition}"), n, condition)
-    fn, ps0, exec_fn, es0 = method_policy(ctx, method, n)
-    eps = ctx.run(condition, physics, fn, ps0, exec_fn, es0, label=f"eval {method} {condition}")
+    eps = evaluate(ctx, method, condition, n)
     eps.save(ctx.path(f"eval_{method}_{condition}.npz"))
     return {"success": int(eps.success.sum()), "n": n, "reasons": _count(eps.failure_reasons())}
 
