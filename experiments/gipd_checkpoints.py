@@ -5,7 +5,12 @@ Tables III-IV) and writes ``checkpoints.json`` into the run folder.
 This looks at the evaluation worlds, so it must never be used to choose a checkpoint (the
 pipeline's ``select`` stage chooses on validation worlds); it measures what a choice costs.
 
-    python experiments/gipd_checkpoints.py runs/gipd_boxflip/<ts> [--methods gipd,acp] [--nominal 50] [--challenging 20]
+``--steps saved`` evaluates only the run's saved (selected) policies; ``key=value`` overrides of
+execution settings (:data:`EXECUTION_KEYS`: the trained weights do not depend on them) measure an
+execution change on the same policies and worlds, e.g. ``policy.clip_stiffness=true``.
+
+    python experiments/gipd_checkpoints.py runs/gipd_boxflip/<ts> [--methods gipd,acp] [--nominal 50] \
+        [--challenging 20] [--steps all|saved|6,12] [--out checkpoints.json] [key=value ...]
 """
 from __future__ import annotations
 
@@ -17,6 +22,10 @@ from cmpjax.io import config as config_io
 from cmpjax.methods.gipd import pipeline
 from cmpjax.methods.gipd.defaults import DEFAULTS
 
+# Settings read only at execution time (prefixes): changing them needs no retraining.
+EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.chain_rates", "executor.", "impedance.", "dp.stiffness",
+                  "acp.max_pos_step", "acp.max_rot_step")
+
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -24,24 +33,39 @@ def main(argv=None) -> dict:
     ap.add_argument("--methods", default=None, help="comma list (default: the run's eval.methods)")
     ap.add_argument("--nominal", type=int, default=None, help="nominal trials (default: the run's; 0 skips)")
     ap.add_argument("--challenging", type=int, default=None, help="challenging trials (default: the run's; 0 skips)")
-    args = ap.parse_args(argv)
+    ap.add_argument("--steps", default="all", help="all | saved (the run's selected policies) | comma list")
+    ap.add_argument("--out", default="checkpoints.json", help="JSON written into the run folder")
+    ap.add_argument("overrides", nargs="*", help=f"execution settings key=value ({', '.join(EXECUTION_KEYS)})")
+    args = ap.parse_intermixed_args(argv)
     cfg_path = os.path.join(args.run_dir, "config.yaml")
     if not os.path.isfile(cfg_path):
         raise SystemExit(f"no run folder {args.run_dir!r} (missing config.yaml)")
     cfg = config_io.merge(DEFAULTS, config_io.load_yaml(cfg_path), where=cfg_path)
+    changed = config_io.apply_overrides(cfg, args.overrides)
+    bad = [k for k in config_io.differences(cfg, changed) if not k.startswith(EXECUTION_KEYS)]
+    if bad:
+        raise SystemExit(f"only execution settings may be overridden ({', '.join(EXECUTION_KEYS)}); got {bad}")
+    cfg = changed
     ctx = pipeline.Context(cfg, args.run_dir, print)
     methods = args.methods.split(",") if args.methods else list(cfg["eval"]["methods"])
     pick = lambda given, key: int(cfg["eval"][key]) if given is None else given
     conds = [(c, n) for c, n in (("nominal", pick(args.nominal, "nominal_trials")),
                                  (pipeline.CHALLENGING[ctx.task.name], pick(args.challenging, "challenging_trials")))
              if n > 0]
-    out = {"run": os.path.abspath(args.run_dir), "methods": {}}
+    out = {"run": os.path.abspath(args.run_dir), "overrides": list(args.overrides), "methods": {}}
     for method in methods:
         model = pipeline.load_method(ctx, method)
         mgr = checkpoints.Manager(ctx.path(f"ckpt_{method}"), keep=None)
+        if args.steps == "saved":
+            steps = ["saved"]
+        else:
+            steps = mgr.all_steps() if args.steps == "all" else [int(s) for s in args.steps.split(",")]
+            missing = sorted(set(steps) - set(mgr.all_steps()))
+            if missing:
+                raise SystemExit(f"{method} has no checkpoints {missing}; kept: {mgr.all_steps()}")
         rows = {}
-        for step in mgr.all_steps():
-            cand = pipeline.checkpoint_model(model, mgr, step)
+        for step in steps:
+            cand = model if step == "saved" else pipeline.checkpoint_model(model, mgr, step)
             rows[str(step)] = {}
             for cond, n in conds:
                 eps = pipeline.evaluate(ctx, method, cond, n, cand)
@@ -49,7 +73,7 @@ def main(argv=None) -> dict:
             print(f"[checkpoints] {method} step {step}: {rows[str(step)]}", flush=True)
         mgr.close()
         out["methods"][method] = rows
-    runs.atomic_write_json(os.path.join(args.run_dir, "checkpoints.json"), out)
+    runs.atomic_write_json(os.path.join(args.run_dir, args.out), out)
     return out
 
 

@@ -239,3 +239,17 @@ def test_no_retracing(rng):
     for _ in range(3):
         jax.block_until_ready(f(B, jnp.asarray(_rand_spd(rng, 5), jnp.float32)))
     chex.clear_trace_counter()
+
+
+def test_clip_spd_matches_numpy_eigen_clip(x64, rng):
+    """clip_spd equals V clip(L) V^T from numpy's eigh; inside-range matrices pass unchanged."""
+    K = _rand_spd(rng, 16, lo=0.05) * 1500.0          # eigenvalues spread below, inside and above
+    lo, hi = 300.0, 1500.0
+    w, V = np.linalg.eigh(K)
+    want = (V * np.clip(w, lo, hi)[:, None, :]) @ np.swapaxes(V, -1, -2)
+    got = np.asarray(jax.jit(spd.clip_spd)(K, lo, hi))
+    np.testing.assert_allclose(got, want, atol=1e-8 * hi)
+    lam = np.linalg.eigvalsh(got)
+    assert lam.min() >= lo - 1e-8 and lam.max() <= hi + 1e-8
+    inside = (V * np.clip(w, 400.0, 1400.0)[:, None, :]) @ np.swapaxes(V, -1, -2)
+    np.testing.assert_allclose(spd.clip_spd(inside, lo, hi), inside, atol=1e-8 * hi)

@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = ["demos.n=3", "eval.nominal_trials=2",
         "eval.challenging_trials=2", "train.steps=12", "train.warmup=2", "train.val_every=6",
         "train.ckpt_every=6", "train.batch_size=16", "timing.steps=10", "timing.stages=2",
-        "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "select.trials=1"]
+        "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "policy.ddim_steps=2",
+        "select.trials=1", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +77,14 @@ def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
     assert set(rows) == {"6", "12"} and json.loads((run_dir / "checkpoints.json").read_text()) == out
     assert rows[str(m["select"]["gipd"]["selected_step"])]["nominal"] == {
         "success": m["eval"]["nominal"]["gipd"]["success"], "n": 2}
+    saved = mod.main([str(run_dir), "--methods", "gipd", "--challenging", "0", "--steps", "saved", "--out", "saved.json",
+                      "policy.anchor=reference"])     # an execution override equal to the run's value
+    assert saved["methods"]["gipd"]["saved"]["nominal"] == rows[str(m["select"]["gipd"]["selected_step"])]["nominal"]
+    assert (run_dir / "saved.json").is_file()
+    with pytest.raises(SystemExit, match="only execution settings"):
+        mod.main([str(run_dir), "train.steps=3"])
+    with pytest.raises(SystemExit, match="no checkpoints"):
+        mod.main([str(run_dir), "--steps", "7"])
 
 
 def test_resume_reuses_stages(run_dir, capsys):
@@ -133,6 +142,8 @@ def test_bad_input_is_named(tmp_path):
     with pytest.raises(ValueError, match="policy.chain_rates must be one of"):
         experiment.main("boxflip", ["--out", str(tmp_path), "policy.chain_rates=velocity"],
                         config_dir=ROOT / "configs" / "gipd")
+    with pytest.raises(ValueError, match="policy.anchor must be one of"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "policy.anchor=tcp"], config_dir=ROOT / "configs" / "gipd")
 
 
 def test_tour_notebook_runs(run_dir):

@@ -192,3 +192,40 @@ def test_next_boundary_pose_rates_always_stiffness_and_direction_rates_on_reques
     np.testing.assert_allclose(a.ndot, (n[1] - n[0]) / dt, rtol=1e-3, atol=2e-3)
     with pytest.raises(ValueError, match="chain_rates must be one of"):
         ex.gipd_policy(None, None, None, None, 50, dt, chain_rates="none")
+
+
+def test_gipd_policy_anchor_and_stiffness_clip(trained):
+    """execution.gipd_policy on a stub task: the plan starts at the previous plan's end
+    ("reference") or at the measured TCP ("measured"); k_bounds clips the commanded stiffness's
+    eigenvalues into the range and keeps its eigenvectors."""
+    from types import SimpleNamespace
+    from cmpjax.methods.gipd import execution as ex
+    pol = trained[0]
+
+    class Task:                      # hashable stub: the policy reads only task.observe
+        observe = staticmethod(lambda obs: obs.o)
+
+    task = Task()
+    ticks, dt = 10, 0.01
+    ps = ex.init_boundary_state(H_O, 4, 1000.0 * jnp.eye(3), jnp.array([0.0, 0.0, 1.0]))
+    ps = ps.replace(frame=jnp.asarray(3, jnp.int32),
+                    b=ps.b.replace(p=jnp.array([0.4, 0.0, 0.3]), K=jnp.diag(jnp.array([500.0, 1000.0, 1500.0]))))
+    tcp = jnp.array([0.4, 0.0, 0.35])
+    obs = SimpleNamespace(o=jnp.array([0.5, 0.4, 0.0, 0.35]),
+                          robot=SimpleNamespace(tcp_pos=tcp, tcp_quat=jnp.array([1.0, 0.0, 0.0, 0.0])))
+    plans = {}
+    for anchor, k_bounds in (("reference", None), ("measured", (800.0, 900.0))):
+        fn = ex.gipd_policy(task, pol, None, None, ticks, dt, k_bounds=k_bounds, anchor=anchor)
+        plans[anchor] = fn(ps, obs, jax.random.PRNGKey(0))[1]
+    np.testing.assert_allclose(plans["reference"].p[0], ps.b.p, atol=1e-4)
+    np.testing.assert_allclose(plans["measured"].p[0], tcp, atol=1e-4)
+    # the network sees no boundary position, so both plans share the sampled K before the clip
+    raw, clipped = plans["reference"].K, plans["measured"].K
+    lam = np.linalg.eigvalsh(np.asarray(clipped))
+    assert lam.min() >= 800.0 - 1e-2 and lam.max() <= 900.0 + 1e-2
+    assert np.linalg.eigvalsh(np.asarray(raw)).max() - np.linalg.eigvalsh(np.asarray(raw)).min() > 100.0
+    np.testing.assert_allclose(raw @ clipped, clipped @ raw, atol=1e-3 * 1e6)   # same eigenvectors
+    with pytest.raises(ValueError, match="anchor must be one of"):
+        ex.gipd_policy(task, pol, None, None, ticks, dt, anchor="tcp")
+    with pytest.raises(ValueError, match="k_bounds"):
+        ex.gipd_policy(task, pol, None, None, ticks, dt, k_bounds=(900.0, 800.0))

@@ -66,3 +66,25 @@ def test_scan_path_matches_python_path_on_mjx():
     b = ro.rollout(be, TASK, phys, _policy, _executor.__wrapped__, scan=False, **kw)
     np.testing.assert_allclose(a.log.tcp_pos, b.log.tcp_pos, atol=1e-6)
     np.testing.assert_array_equal(a.policy_state, b.policy_state)
+
+
+@chex.assert_max_traces(n=1)
+def _bound_policy(step, count, obs, key):
+    """Plans a target ``step`` m further along x at every replan (``step``: a ParamFn's params)."""
+    return count + 1, obs.robot.tcp_pos * 0 + jnp.array([1.0, 0.0, 0.0]) * step * (count + 1) + jnp.array([0, 0, 0.3])
+
+
+def test_param_fn_weights_are_arguments_not_constants():
+    """Rollouts of one ParamFn with other params compile once (max_traces=1 on the policy and the
+    executor) and still use each call's params: the reference steps by each call's own increment."""
+    be = make_backend("mujoco", TASK, n_threads=1)
+    phys = TASK.sample_physics(jax.random.PRNGKey(0), 2)
+    executor = chex.assert_max_traces(n=1)(_executor.__wrapped__)
+    refs = []
+    for step in (0.01, 0.02):
+        res = ro.rollout(be, TASK, phys, ro.ParamFn(_bound_policy, jnp.asarray(step)), executor,
+                         key=jax.random.PRNGKey(0), impedance_params=imp.impedance_params(TASK.robot_info),
+                         policy_state0=jnp.asarray(0), executor_state0=jnp.asarray(0.0), log_every=2)
+        refs.append(np.asarray(res.log.ref.pos[0, ::5, 0]))
+    np.testing.assert_allclose(refs[0], 0.01 * np.arange(1, 6), atol=1e-6)
+    np.testing.assert_allclose(refs[1], 0.02 * np.arange(1, 6), atol=1e-6)

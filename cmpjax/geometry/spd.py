@@ -3,7 +3,8 @@
 Matrix functions via a 3x3 Jacobi ``eigh`` (:func:`eigh3`; ``f(S) = V f(L) V^T``), the
 affine-invariant Riemannian metric (AIRM) exponential/logarithm at a base point (GIPD eq. 10), the
 AIRM distance (GIPD eq. 17), Mandel encoding of a symmetric 3x3 (GIPD eq. 10,
-``z_K = Mandel(U)``), a validity check and a projection onto S++ with an eigenvalue floor.
+``z_K = Mandel(U)``), a validity check, a projection onto S++ with an eigenvalue floor and an
+eigenvalue clip to a range.
 
 Gradients
 ---------
@@ -272,3 +273,17 @@ def project_spd(K, eig_floor: float) -> jnp.ndarray:
     S = _sym("K", K)
     floor = jnp.asarray(eig_floor, S.dtype)[..., None, None] * jnp.eye(3, dtype=S.dtype)
     return _relu_m(S - floor) + floor
+
+
+def clip_spd(K, eig_lo, eig_hi) -> jnp.ndarray:
+    """``V clip(L, eig_lo, eig_hi) V^T``: every eigenvalue of ``K`` moved into ``[eig_lo, eig_hi]``,
+    eigenvectors kept (a stiffness bounded to a range, its principal axes unchanged).
+
+    ``K`` ``(..., 3, 3)`` is symmetrised; ``0 < eig_lo <= eig_hi`` (same units as K; traced scalars
+    or broadcast ``(...)`` allowed). Computed as :func:`project_spd` to the floor, then the mirrored
+    projection ``hi I - P(hi I - K)`` to the ceiling (same eigenvectors). Non-finite input stays
+    non-finite. Differentiable (gradient 0 through clipped eigenvalues).
+    """
+    S = project_spd(K, eig_lo)
+    ceil = jnp.asarray(eig_hi, S.dtype)[..., None, None] * jnp.eye(3, dtype=S.dtype)
+    return ceil - _relu_m(ceil - S)

@@ -7,7 +7,9 @@
                        event_state, events = task.events_step(event_state, obs, wrench)
                        backend.step_control(worlds, tau, task.joint_torque(physics, obs))
 
-All user functions are pure and written for ONE world; the rollout vmaps them. On a JAX backend
+All user functions are pure and written for ONE world; the rollout vmaps them. A policy or executor
+given as a :class:`ParamFn` passes its parameters (network weights) as traced arguments, so
+rollouts that differ only in those weights (checkpoints of one training) share one compile. On a JAX backend
 (``mjx``) the whole rollout is one jitted function of nested ``lax.scan``s; on the ``mujoco``
 backend a Python loop calls ONE jitted tick function on the batch per control tick (the same
 function, so both backends run the same control code and random numbers).
@@ -87,6 +89,26 @@ class _Carry:
     tau_prev: jnp.ndarray
 
 
+class ParamFn(struct.PyTreeNode):
+    """``fn(params, *args)`` as a callable pytree, for ``policy_fn``/``executor_fn`` of :func:`rollout`.
+
+    ``params`` (any pytree of arrays, e.g. a trained model) enters the rollout's jitted functions as
+    an argument instead of a compile-time constant; ``fn`` (static) keys the compile cache, so it
+    must be one stable object (module-level or cached, not a fresh closure per call) for rollouts
+    with other ``params`` of the same structure to reuse the compile."""
+
+    fn: Callable = struct.field(pytree_node=False)
+    params: Pytree
+
+    def __call__(self, *args):
+        return self.fn(self.params, *args)
+
+
+def _unbind(f):
+    """``(static function, params)`` of a policy/executor: a ParamFn's parts, else ``(f, None)``."""
+    return (f.fn, f.params) if isinstance(f, ParamFn) else (f, None)
+
+
 def _strong(x):
     """Array with a fixed (non-weak) dtype, so a scan/jit carry keeps one type across ticks."""
     x = jnp.asarray(x)
@@ -112,7 +134,8 @@ def rollout(backend, task, physics: PhysicsParams, policy_fn: Callable, executor
       backend: from ``sim.backends.make_backend`` (built for ``task``).
       task: a ``sim.tasks.base.Task`` (rates, events, success, joint_torque).
       physics: PhysicsParams with leading (B,) axis.
-      policy_fn: ``(policy_state, obs: SimObs, key) -> (policy_state, plan)``, called every policy_dt.
+      policy_fn: ``(policy_state, obs: SimObs, key) -> (policy_state, plan)``, called every policy_dt
+        (a plain function or a :class:`ParamFn`; so may ``executor_fn`` be).
       executor_fn: ``(exec_state, plan, obs: SimObs, wrench (6,), t_plan (), key) -> (exec_state,
         ImpedanceRef)`` or ``-> (exec_state, ImpedanceRef, aux)`` with ``aux`` a dict of arrays
         logged as ``RolloutLog.aux`` (executor diagnostics), every control tick; ``t_plan`` is the
@@ -141,9 +164,11 @@ def rollout(backend, task, physics: PhysicsParams, policy_fn: Callable, executor
     B = physics.qpos0.shape[0]
     if sensing_params is None:
         sensing_params = sensing.sensing_params(dt=task.control_dt)
+    (policy_fn, policy_params), (executor_fn, executor_params) = _unbind(policy_fn), _unbind(executor_fn)
     hp = dict(impedance=impedance_params, sensing=sensing_params, key=key, policy_state0=policy_state0,
-              executor_state0=executor_state0)
-    fns = _functions(task, policy_fn, executor_fn, controller_fn, B, ticks, bool(states_batched))
+              executor_state0=executor_state0, policy_params=policy_params, executor_params=executor_params)
+    fns = _functions(task, policy_fn, policy_params is not None, executor_fn, executor_params is not None,
+                     controller_fn, B, ticks, bool(states_batched))
     worlds = backend.reset(physics)
     physics = jax.tree_util.tree_map(jnp.asarray, physics)
     if backend.is_jax if scan is None else scan:
@@ -156,14 +181,21 @@ def rollout(backend, task, physics: PhysicsParams, policy_fn: Callable, executor
 _CACHE: dict = {}
 
 
-def _functions(task, policy_fn, executor_fn, controller_fn, B, ticks, states_batched):
+def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched):
     """Per-world/batch closures for these static inputs, cached (with their jitted forms) so repeated
-    rollouts with the same functions do not recompile. Hyperparameters travel in ``hp``."""
-    key_ = (id(task), id(policy_fn), id(executor_fn), id(controller_fn), B, ticks, states_batched)
+    rollouts with the same functions do not recompile. Hyperparameters and the parameters of bound
+    (:class:`ParamFn`) functions travel in ``hp``."""
+    key_ = (id(task), policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched)
     hit = _CACHE.get(key_)
-    if hit is not None and hit["refs"][0] is task and hit["refs"][1] is policy_fn and hit["refs"][2] is executor_fn:
+    if hit is not None and hit["task"] is task:
         return hit
     njt = len(task.sensors.tracked_joints)
+
+    def policy(hp, *args):
+        return policy_fn(hp["policy_params"], *args) if policy_bound else policy_fn(*args)
+
+    def executor(hp, *args):
+        return executor_fn(hp["executor_params"], *args) if executor_bound else executor_fn(*args)
 
     def ctrl(ref, st, tau_prev, ip):
         if controller_fn is None:
@@ -173,7 +205,7 @@ def _functions(task, policy_fn, executor_fn, controller_fn, B, ticks, states_bat
     def world_tick(carry: _Carry, obs, plan, t_plan, key, phys, hp):
         k_s, k_e = jax.random.split(key)
         s_state, wrench = sensing.estimate_wrench(hp["sensing"], obs.robot, k_s, carry.sensing_state)
-        e_state, ref, *aux = executor_fn(carry.executor_state, plan, obs, wrench, t_plan, k_e)
+        e_state, ref, *aux = executor(hp, carry.executor_state, plan, obs, wrench, t_plan, k_e)
         tau = ctrl(ref, obs.robot, carry.tau_prev, hp["impedance"])
         ev_state, events = task.events_step(carry.event_state, obs, wrench)
         jt = task.joint_torque(phys, obs)
@@ -189,7 +221,8 @@ def _functions(task, policy_fn, executor_fn, controller_fn, B, ticks, states_bat
             carry, obs, plan, t_plan, _world_keys(hp["key"], 2 * i + 1, B), phys, hp)
 
     def batch_policy(carry, obs, p, hp):
-        ps, plan = jax.vmap(policy_fn)(carry.policy_state, obs, _world_keys(hp["key"], 2 * p * ticks, B))
+        ps, plan = jax.vmap(lambda *a: policy(hp, *a))(carry.policy_state, obs,
+                                                        _world_keys(hp["key"], 2 * p * ticks, B))
         return carry.replace(policy_state=ps), plan
 
     def init_carry(obs, hp):
@@ -205,7 +238,7 @@ def _functions(task, policy_fn, executor_fn, controller_fn, B, ticks, states_bat
                              policy_state=carry.policy_state, executor_state=carry.executor_state,
                              event_state=carry.event_state)
 
-    out = dict(refs=(task, policy_fn, executor_fn, controller_fn), batch_tick=batch_tick, batch_policy=batch_policy,
+    out = dict(task=task, batch_tick=batch_tick, batch_policy=batch_policy,
                init_carry=init_carry, finish=finish, tick_jit=jax.jit(batch_tick), policy_jit=jax.jit(batch_policy),
                runs={})
     if len(_CACHE) >= 32:

@@ -17,8 +17,8 @@ train:
   batch_size: 256
   ckpt_every: 1000
 select:
-  trials: 0             # on mjx each candidate checkpoint costs one more rollout compile (~80 s, an
-                        # estimate from the rollouts above): select.trials=50 adds ~8 min (3 methods x 2)
+  trials: 0             # select.trials=50 adds per method one rollout compile (candidates share it:
+                        # weights are rollout arguments) and select.candidates rollouts of 50 worlds
 timing:
   steps: 2000
 policy:

@@ -21,6 +21,8 @@ command ``(p_b, q_b)``.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +37,7 @@ from cmpjax.learn import train as tr
 from cmpjax.methods.gipd import data as gdata
 from cmpjax.methods.gipd.episodes import LOG_EVERY
 from cmpjax.methods.gipd.execution import push_history
+from cmpjax.sim.rollout import ParamFn
 
 ACT_DIM = 10
 BUF = 16
@@ -185,13 +188,12 @@ class ACPState:
     rejected: jnp.ndarray
 
 
-def make_executor(model: ACPModel, c: dict, k_rot: float, task):
-    """``(init, executor_fn)``: the ACP policy queried every policy step inside the control loop."""
+def make_executor(model: ACPModel, c: dict, k_rot: float, task, clip_stiffness: bool = False):
+    """``(init, executor_fn)``: the ACP policy queried every policy step inside the control loop.
+    ``executor_fn`` is a :class:`ParamFn` bound to ``model``: other checkpoints reuse the compile.
+    ``clip_stiffness`` clips the predicted ``k`` into its labels' range ``[k_low, k_high]``."""
     obs_dim = int(model.obs_norm.mean.shape[-1])
-    sched = diffusion.cosine_schedule(model.diffusion_steps)
-    net = network(model.down_dims)
     k_high = float(c["k_high"])
-    K_rot = k_rot * jnp.eye(3)
 
     def init():
         z3, zq = jnp.zeros(3), jnp.array([1.0, 0, 0, 0])
@@ -200,26 +202,38 @@ def make_executor(model: ACPModel, c: dict, k_rot: float, task):
                         vt0=z3, vt1=z3, k0=jnp.asarray(k_high), k1=jnp.asarray(k_high),
                         axis=jnp.array([0.0, 0.0, 1.0]), started=jnp.asarray(False), rejected=jnp.asarray(0, jnp.int32))
 
-    def replan(s: ACPState, obs, key):
+    k_range = (float(c["k_low"]), k_high) if clip_stiffness else None
+    step = _executor_step(task, float(k_rot), k_high, float(c["max_pos_step"]), float(c["max_rot_step"]), k_range)
+    return init, ParamFn(step, model)
+
+
+@functools.lru_cache(maxsize=64)
+def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range):
+    K_rot = k_rot * jnp.eye(3)
+
+    def replan(model: ACPModel, s: ACPState, obs, key):
         o = task.observe(obs)
         hist = push_history(s.frame, s.hist, o)
         pb = jnp.where(s.started, s.p1, obs.robot.tcp_pos)
         qb = jnp.where(s.started, s.q1, obs.robot.tcp_quat)
         cond = _cond(model, hist, s.buf)
+        net = network(model.down_dims)
 
         def x0_fn(z, k):
             return net.apply(model.variables, z, k, cond)
 
-        z = diffusion.sample(x0_fn, sched, jax.random.normal(key, (model.horizon, ACT_DIM)),
+        z = diffusion.sample(x0_fn, diffusion.cosine_schedule(model.diffusion_steps),
+                             jax.random.normal(key, (model.horizon, ACT_DIM)),
                              jax.random.fold_in(key, 1), steps=model.sample_steps)
         a = model.act_norm.denormalize(z)
         p = pb + a[:, :3]
         q = quat.exp_at(qb, a[:, 3:6])
         vt = p + a[:, 6:9]
         k = jnp.exp(a[:, 9])
+        k = k if k_range is None else jnp.clip(k, *k_range)
         dp = jnp.linalg.norm(p[1] - pb)
         dr = quat.distance(q[1], qb)
-        ok = (dp <= c["max_pos_step"]) & (dr <= c["max_rot_step"]) & jnp.all(jnp.isfinite(a))
+        ok = (dp <= max_pos_step) & (dr <= max_rot_step) & jnp.all(jnp.isfinite(a))
         ok = ok | ~s.started
         keep = lambda new, old: jnp.where(ok, new, old)
         # rejected chunk: hold the previous command (segment collapses onto its end point)
@@ -228,11 +242,11 @@ def make_executor(model: ACPModel, c: dict, k_rot: float, task):
                          vt0=keep(vt[0], s.vt1), vt1=keep(vt[1], s.vt1), k0=keep(k[0], s.k1), k1=keep(k[1], s.k1),
                          started=jnp.asarray(True), rejected=s.rejected + (~ok).astype(jnp.int32))
 
-    def executor_fn(s: ACPState, plan, obs, wrench, t_plan, key):
+    def executor_fn(model: ACPModel, s: ACPState, plan, obs, wrench, t_plan, key):
         del plan
         buf = jnp.where(s.tick % LOG_EVERY == 0, jnp.concatenate([s.buf[1:], wrench[None]], 0), s.buf)
         s = s.replace(buf=jnp.where(s.tick == 0, jnp.broadcast_to(wrench, s.buf.shape), buf))
-        s = jax.lax.cond(t_plan == 0.0, lambda st: replan(st, obs, key), lambda st: st, s)
+        s = jax.lax.cond(t_plan == 0.0, lambda st: replan(model, st, obs, key), lambda st: st, s)
         w = jnp.clip(t_plan / task.policy_dt, 0.0, 1.0)
         p = s.p0 + w * (s.p1 - s.p0)
         q = quat.slerp(s.q0, s.q1, w)
@@ -246,4 +260,4 @@ def make_executor(model: ACPModel, c: dict, k_rot: float, task):
         aux = dict(gate=jnp.zeros(()), rho=dn, f_c=jnp.zeros(()), n=axis, A=jnp.zeros(()), Z=jnp.zeros(()), p0=p)
         return s.replace(tick=s.tick + 1, axis=axis), ref, aux
 
-    return init, executor_fn
+    return executor_fn

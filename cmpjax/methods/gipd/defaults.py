@@ -35,6 +35,9 @@ DEFAULTS = {
         "obs_embed": 64,
         "k_ref": 1500.0,        # N/m, unit of the GIP stiffness channel
         "chain_rates": "pose",  # rates the next plan's boundary inherits: "pose" (K, n: values only) or "all"
+        "anchor": "reference",  # where each plan starts: "reference" (previous plan's end) or "measured" (TCP pose)
+        "clip_stiffness": False,  # clip commanded stiffness into its labels' range (GIPD: [labels.k_min,
+                                  # max(k_max, k_perp)]; ACP: [acp.k_low, acp.k_high]); DP's is fixed
     },
     "train": {
         "steps": 1500,

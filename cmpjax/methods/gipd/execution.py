@@ -19,6 +19,7 @@ C1; stiffness and direction C0 by default: see :func:`_next_boundary`).
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -27,9 +28,11 @@ from flax import struct
 
 from cmpjax.control import admittance, impedance
 from cmpjax.geometry import quaternion as quat
+from cmpjax.geometry import spd
 from cmpjax.methods.gipd import curriculum
 from cmpjax.methods.gipd import policy as gpolicy
 from cmpjax.primitives import gip
+from cmpjax.sim.rollout import ParamFn
 
 
 @struct.dataclass
@@ -189,30 +192,57 @@ def check_chain_rates(rates: str, name: str = "chain_rates") -> None:
 
 
 def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, control_dt: float,
-                k_ref: float = 1.0, steps: int | None = None, chain_rates: str = "pose") -> Callable:
+                k_ref: float = 1.0, steps: int | None = None, chain_rates: str = "pose",
+                k_bounds: tuple[float, float] | None = None, anchor: str = "reference") -> ParamFn:
     """GIPD policy function: sample a nominal GIP from the observation history (eqs. 1-3, 12-15),
     refit it exactly (it lies in the decoder's span) and decode it at the control-rate timestamps
     of the next policy step (``ticks + 1`` samples; the last one is the next boundary).
 
     The GIP's stiffness channel is in units of ``k_ref`` N/m (the AIRM loss is scale-invariant; the
     scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``. ``chain_rates``: which
-    rates the next boundary inherits (:func:`_next_boundary`)."""
+    rates the next boundary inherits (:func:`_next_boundary`). ``k_bounds = (lo, hi)`` N/m clips
+    the commanded stiffness's eigenvalues into that range (``spd.clip_spd``; axes kept), e.g. the
+    range its labels span; the plan chain (next boundary) keeps the sampled value. ``anchor``:
+    where each new plan starts, ``"reference"`` (the previous plan's end: a continuous command)
+    or ``"measured"`` (the measured TCP pose, with the previous plan's rates, K and n: the training
+    windows start at the demonstrated TCP pose). Returned as a :class:`ParamFn` bound to
+    ``(policy, a_model, z_model)``: other checkpoints reuse the compile."""
     check_chain_rates(chain_rates)
-    cfg = policy.config
-    times = jnp.asarray(cfg.times, jnp.float32)
+    if anchor not in ANCHORS:
+        raise ValueError(f"anchor must be one of {ANCHORS}, got {anchor!r}")
+    if k_bounds is not None:
+        lo, hi = (float(k) for k in k_bounds)
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"k_bounds must satisfy 0 < lo <= hi, got {k_bounds!r}")
+        k_bounds = (lo, hi)
+    return ParamFn(_gipd_step(task, int(ticks), float(control_dt), float(k_ref), steps, chain_rates, k_bounds,
+                              anchor), (policy, a_model, z_model))
+
+
+ANCHORS = ("reference", "measured")
+
+
+@functools.lru_cache(maxsize=64)
+def _gipd_step(task, ticks, control_dt, k_ref, steps, chain_rates, k_bounds, anchor) -> Callable:
     fine = jnp.arange(ticks + 1, dtype=jnp.float32) * control_dt
 
-    def policy_fn(ps: BoundaryState, obs, key):
+    def policy_fn(params, ps: BoundaryState, obs, key):
+        policy, a_model, z_model = params
+        cfg = policy.config
         o = task.observe(obs)
         hist = push_history(ps.frame, ps.hist, o)
         b0 = initial_boundary(obs, ps.b.K, ps.b.n)
         b = jax.tree_util.tree_map(lambda x, y: jnp.where(ps.frame == 0, x, y), b0, ps.b)
+        if anchor == "measured":
+            b = b.replace(p=b0.p, q=b0.q)
         traj = gpolicy.sample(policy, hist, b, key, steps=steps)
-        theta = gip.fit(traj, b, times, cfg.gip)
+        theta = gip.fit(traj, b, jnp.asarray(cfg.times, jnp.float32), cfg.gip)
         dense = gip.decode(theta, b, fine, cfg.gip)
         A, Z = _timing(a_model, z_model, hist, o.dtype)
-        plan = Nominal(p=dense.p[:ticks], q=dense.q[:ticks], K=k_ref * dense.K[:ticks], n=dense.n[:ticks],
-                       A=A, Z=Z, eligible=jnp.asarray(True))
+        K = k_ref * dense.K[:ticks]
+        K = K if k_bounds is None else spd.clip_spd(K, *k_bounds)
+        plan = Nominal(p=dense.p[:ticks], q=dense.q[:ticks], K=K, n=dense.n[:ticks], A=A, Z=Z,
+                       eligible=jnp.asarray(True))
         nb = _next_boundary(dense.p[-2:], dense.q[-2:], dense.K[-2:], dense.n[-2:], control_dt, chain_rates)
         return BoundaryState(frame=ps.frame + 1, hist=hist, b=nb), plan
 
@@ -220,14 +250,19 @@ def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, cont
 
 
 def dp_policy(task, policy: gpolicy.Policy, ticks: int, control_dt: float, stiffness: float,
-              steps: int | None = None) -> Callable:
+              steps: int | None = None) -> ParamFn:
     """Diffusion Policy baseline: sample a Cartesian pose chunk (no geometric decoding), execute its
     first segment linearly interpolated (slerp) at the control rate with a fixed isotropic
-    stiffness and no force coupling (A = 0)."""
+    stiffness and no force coupling (A = 0). A :class:`ParamFn` bound to ``policy``."""
+    return ParamFn(_dp_step(task, int(ticks), float(control_dt), float(stiffness), steps), policy)
+
+
+@functools.lru_cache(maxsize=64)
+def _dp_step(task, ticks, control_dt, stiffness, steps) -> Callable:
     K = stiffness * jnp.eye(3)
     w = jnp.arange(ticks + 1, dtype=jnp.float32) / ticks
 
-    def policy_fn(ps: BoundaryState, obs, key):
+    def policy_fn(policy, ps: BoundaryState, obs, key):
         o = task.observe(obs)
         hist = push_history(ps.frame, ps.hist, o)
         b0 = initial_boundary(obs, K, ps.b.n)

@@ -468,19 +468,23 @@ def method_policy(ctx: Context, method: str, B: int, model=None):
     obs_dim = Episodes.load(ctx.path("demos.npz")).obs.shape[-1]
     n0 = jnp.asarray(_n0(ctx), jnp.float32)
     k_ref = float(ctx.cfg["policy"]["k_ref"])
+    clip = bool(ctx.cfg["policy"]["clip_stiffness"])
     if method in ("gipd", "dp"):
         pol = model
         if method == "gipd":
             a_model, z_model = load_timing(ctx.path("timing_models.npz"), obs_dim, h_o)
             K0 = ctx.cfg["labels"]["k_perp"] / k_ref * jnp.eye(3)
+            lab = ctx.cfg["labels"]
+            k_bounds = (lab["k_min"], max(lab["k_max"], lab["k_perp"])) if clip else None
             fn = ex.gipd_policy(ctx.task, pol, a_model, z_model, ctx.ticks, ctx.task.control_dt, k_ref,
-                                chain_rates=ctx.cfg["policy"]["chain_rates"])
+                                chain_rates=ctx.cfg["policy"]["chain_rates"], k_bounds=k_bounds,
+                                anchor=ctx.cfg["policy"]["anchor"])
         else:
             K0 = ctx.cfg["dp"]["stiffness"] / k_ref * jnp.eye(3)
             fn = ex.dp_policy(ctx.task, pol, ctx.ticks, ctx.task.control_dt, ctx.cfg["dp"]["stiffness"])
         ps0 = _batched(ex.init_boundary_state(h_o, obs_dim, K0, n0), B)
         return fn, ps0, None, None
-    init, fn = acp_lib.make_executor(model, ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"], ctx.task)
+    init, fn = acp_lib.make_executor(model, ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"], ctx.task, clip)
     return _hold, jnp.zeros((B,)), fn, _batched(init(), B)
 
 
@@ -497,8 +501,8 @@ def stage_select(ctx: Context, method: str) -> dict:
     ``train.ckpt_every`` steps) each run the same ``select.trials`` nominal worlds (key
     ``select-nominal``, not the evaluation worlds' key) with the same rollout noise; the most
     successful (ties: the later step) is saved as the method's policy. The evaluation worlds and
-    the challenging condition are never looked at. (One rollout per candidate: combining them in
-    one batch through a per-world ``lax.switch`` ran ~4x slower per world on CPU.)
+    the challenging condition are never looked at. One rollout per candidate, all sharing one
+    compile (the policies are :class:`cmpjax.sim.rollout.ParamFn`s: weights are arguments).
 
     Returns:
       ``{"n", "selected_step", "candidates": {step: successes}}``; ``selected_step`` is None (and the
@@ -620,6 +624,8 @@ def reuse_data_stages(src_run: str, run_dir: str, cfg: dict, log: Callable[[str]
 def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
     ex.check_chain_rates(cfg["policy"]["chain_rates"], "policy.chain_rates")   # before any stage runs
+    if cfg["policy"]["anchor"] not in ex.ANCHORS:
+        raise ValueError(f"policy.anchor must be one of {ex.ANCHORS}, got {cfg['policy']['anchor']!r}")
     ctx = Context(cfg, run_dir, log)
     log(f"[gipd] backend {ctx.backend_kind} on {ctx.device}; {cfg['demos']['n']} demos")
     results: dict = {}

@@ -40,7 +40,9 @@ class CPUWorlds:
     """Mutable batch of B C-engine worlds (numpy). ``step_control`` updates it in place."""
 
     state: dict          # time (B,), qpos (B, nq), qvel (B, nv), act (B, na), qacc_warmstart (B, nv)
-    raw: dict            # raw observation buffers, see backends.common
+    raw: dict            # raw observation buffers (see backends.common): views into ``flat``
+    flat: np.ndarray     # (B, F) every raw buffer side by side, sent to the device in one transfer
+    layout: tuple        # ((name, column offset, shape), ...) of the raw buffers in ``flat``
     failed: np.ndarray   # (B,) bool
     reason: np.ndarray   # (B,) int32
     varying: dict        # per-world model fields that differ between worlds, (B, ...)
@@ -73,7 +75,7 @@ class MujocoBackend:
         self._pool = concurrent.futures.ThreadPoolExecutor(self.n_threads) if self.n_threads > 1 else None
         self._elliptic = self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
         self._touched: tuple = ()      # model fields overridden at the last reset (restored next)
-        self._build_obs = jax.jit(jax.vmap(functools.partial(build_obs, idx=self.index)))
+        self._build_obs = jax.jit(functools.partial(_unpack_obs, idx=self.index), static_argnums=1)
 
     def _new_pair(self):
         m = copy.deepcopy(self.model)
@@ -109,15 +111,15 @@ class MujocoBackend:
                 varying[name] = val
         self._touched = tuple(touched)
         nv, nbt = m.nv, len(self.index.body_ids)
-        state = dict(time=np.zeros(B), qpos=qpos0.copy(), qvel=qvel0.copy(), act=np.zeros((B, m.na)),
+        flat, raw, layout = _packed(B, dict(time=(), qpos=(m.nq,), qvel=(nv,), jac=(6, nv), M=(nv, nv),
+                                    frc=(len(_FRC), nv), tcp_pos=(3,), tcp_mat=(9,), xpos=(nbt, 3),
+                                    xquat=(nbt, 4), cvel=(nbt, 6), com_root=(nbt, 3),
+                                    contact_force=(self.index.npair,)))
+        raw["qpos"][...], raw["qvel"][...] = qpos0, qvel0
+        state = dict(time=raw["time"], qpos=raw["qpos"], qvel=raw["qvel"], act=np.zeros((B, m.na)),
                      qacc_warmstart=np.zeros((B, nv)))
-        raw = dict(time=state["time"], qpos=state["qpos"], qvel=state["qvel"], jac=np.zeros((B, 6, nv)),
-                   M=np.zeros((B, nv, nv)), frc=np.zeros((B, len(_FRC), nv)),
-                   tcp_pos=np.zeros((B, 3)), tcp_mat=np.zeros((B, 9)), xpos=np.zeros((B, nbt, 3)),
-                   xquat=np.zeros((B, nbt, 4)), cvel=np.zeros((B, nbt, 6)), com_root=np.zeros((B, nbt, 3)),
-                   contact_force=np.zeros((B, self.index.npair)))
-        worlds = CPUWorlds(state=state, raw=raw, failed=np.zeros(B, bool), reason=np.zeros(B, np.int32),
-                           varying=varying)
+        worlds = CPUWorlds(state=state, raw=raw, flat=flat, layout=layout, failed=np.zeros(B, bool),
+                           reason=np.zeros(B, np.int32), varying=varying)
         bad = ~(np.all(np.isfinite(qpos0), 1) & np.all(np.isfinite(qvel0), 1))
         worlds.failed[bad] = True
         worlds.reason[bad] = REASON_NAN
@@ -146,12 +148,10 @@ class MujocoBackend:
         return worlds
 
     def observe(self, worlds: CPUWorlds) -> SimObs:
-        """Batched SimObs (B, ...) as JAX arrays (float32 unless x64)."""
-        r = worlds.raw
-        raw = dict(time=r["time"], qpos=r["qpos"], qvel=r["qvel"], jac=r["jac"], M=r["M"],
-                   **{name: r["frc"][:, k] for k, name in enumerate(_FRC)}, tcp_pos=r["tcp_pos"],
-                   tcp_mat=r["tcp_mat"], xpos=r["xpos"], xquat=r["xquat"], cvel=r["cvel"], com_root=r["com_root"], contact_force=r["contact_force"])
-        return self._build_obs(jax.device_put(raw))
+        """Batched SimObs (B, ...) as JAX arrays (float32 unless x64): the packed raw buffer goes to
+        the device as ONE array (one transfer per tick instead of one per field) and is unpacked
+        by static slices inside the jitted ``build_obs``."""
+        return self._build_obs(jax.device_put(worlds.flat), worlds.layout)
 
     def status(self, worlds: CPUWorlds) -> WorldStatus:
         return WorldStatus(failed=jnp.asarray(worlds.failed), reason=jnp.asarray(worlds.reason))
@@ -255,3 +255,24 @@ class MujocoBackend:
         w = idx.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
         return fn @ w
 
+
+def _packed(B: int, shapes: dict) -> tuple[np.ndarray, dict, tuple]:
+    """One zeroed float64 ``(B, F)`` buffer, a ``(B, *shape)`` view into it per name, and the
+    static layout ``((name, column offset, shape), ...)``."""
+    sizes = [int(np.prod(sh, dtype=int)) for sh in shapes.values()]
+    flat = np.zeros((B, sum(sizes)))
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+    views = {k: flat[:, o:o + n].reshape((B,) + sh) for (k, sh), o, n in zip(shapes.items(), offsets, sizes)}
+    return flat, views, tuple((k, int(o), tuple(sh)) for (k, sh), o in zip(shapes.items(), offsets))
+
+
+def _unpack_obs(flat, layout, idx) -> SimObs:
+    """``(B, F)`` packed raw buffer + static ``((name, offset, shape), ...)`` -> batched SimObs."""
+    B = flat.shape[0]
+    raw = {}
+    for name, off, shape in layout:
+        n = int(np.prod(shape, dtype=int))
+        raw[name] = flat[:, off:off + n].reshape((B,) + tuple(shape))
+    frc = raw.pop("frc")
+    raw.update({name: frc[:, k] for k, name in enumerate(_FRC)})
+    return jax.vmap(functools.partial(build_obs, idx=idx))(raw)
