@@ -105,8 +105,8 @@ class ParamFn(struct.PyTreeNode):
 
 
 def _unbind(f):
-    """``(static function, params)`` of a policy/executor: a ParamFn's parts, else ``(f, None)``."""
-    return (f.fn, f.params) if isinstance(f, ParamFn) else (f, None)
+    """``(static function, params, bound)`` of a policy/executor: a ParamFn's parts, else ``(f, None, False)``."""
+    return (f.fn, f.params, True) if isinstance(f, ParamFn) else (f, None, False)
 
 
 def _strong(x):
@@ -164,11 +164,12 @@ def rollout(backend, task, physics: PhysicsParams, policy_fn: Callable, executor
     B = physics.qpos0.shape[0]
     if sensing_params is None:
         sensing_params = sensing.sensing_params(dt=task.control_dt)
-    (policy_fn, policy_params), (executor_fn, executor_params) = _unbind(policy_fn), _unbind(executor_fn)
+    policy_fn, policy_params, policy_bound = _unbind(policy_fn)
+    executor_fn, executor_params, executor_bound = _unbind(executor_fn)
     hp = dict(impedance=impedance_params, sensing=sensing_params, key=key, policy_state0=policy_state0,
               executor_state0=executor_state0, policy_params=policy_params, executor_params=executor_params)
-    fns = _functions(task, policy_fn, policy_params is not None, executor_fn, executor_params is not None,
-                     controller_fn, B, ticks, bool(states_batched))
+    fns = _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks,
+                     bool(states_batched))
     worlds = backend.reset(physics)
     physics = jax.tree_util.tree_map(jnp.asarray, physics)
     if backend.is_jax if scan is None else scan:
@@ -260,13 +261,17 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
     tick_fn, policy = fns["tick_jit"], fns["policy_jit"]
     obs = backend.observe(worlds)
     carry = fns["init_carry"](obs, hp)
+    # Each jitted call gets only what it reads: a policy network's weights are not flattened and
+    # checked at every control tick, nor the executor's at every replan.
+    hp_tick = dict(hp, policy_params=None, policy_state0=None, executor_state0=None)
+    hp_policy = dict(hp_tick, policy_params=hp["policy_params"], executor_params=None)
     logs, failed, reason = [], [], []
     for p in range(n_policy):
-        carry, plan = policy(carry, obs, jnp.asarray(p), hp)
+        carry, plan = policy(carry, obs, jnp.asarray(p), hp_policy)
         for c in range(ticks):
             i = p * ticks + c
             carry, tau, jt, log = tick_fn(carry, obs, plan, jnp.asarray(c * control_dt, jnp.float32), jnp.asarray(i),
-                                          physics, hp)
+                                          physics, hp_tick)
             if c % log_every == 0:
                 logs.append(log)
                 st = backend.status(worlds)

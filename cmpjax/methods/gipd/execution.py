@@ -208,8 +208,7 @@ def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, cont
     windows start at the demonstrated TCP pose). Returned as a :class:`ParamFn` bound to
     ``(policy, a_model, z_model)``: other checkpoints reuse the compile."""
     check_chain_rates(chain_rates)
-    if anchor not in ANCHORS:
-        raise ValueError(f"anchor must be one of {ANCHORS}, got {anchor!r}")
+    check_anchor(anchor)
     if k_bounds is not None:
         lo, hi = (float(k) for k in k_bounds)
         if not 0.0 < lo <= hi:
@@ -220,6 +219,12 @@ def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, cont
 
 
 ANCHORS = ("reference", "measured")
+
+
+def check_anchor(anchor: str, name: str = "anchor") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``anchor`` is one of :data:`ANCHORS`."""
+    if anchor not in ANCHORS:
+        raise ValueError(f"{name} must be one of {ANCHORS}, got {anchor!r}")
 
 
 @functools.lru_cache(maxsize=64)

@@ -624,8 +624,7 @@ def reuse_data_stages(src_run: str, run_dir: str, cfg: dict, log: Callable[[str]
 def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
     ex.check_chain_rates(cfg["policy"]["chain_rates"], "policy.chain_rates")   # before any stage runs
-    if cfg["policy"]["anchor"] not in ex.ANCHORS:
-        raise ValueError(f"policy.anchor must be one of {ex.ANCHORS}, got {cfg['policy']['anchor']!r}")
+    ex.check_anchor(cfg["policy"]["anchor"], "policy.anchor")
     ctx = Context(cfg, run_dir, log)
     log(f"[gipd] backend {ctx.backend_kind} on {ctx.device}; {cfg['demos']['n']} demos")
     results: dict = {}
