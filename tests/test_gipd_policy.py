@@ -151,6 +151,32 @@ def test_checkpoint_round_trip_and_resume(trained, tmp_path):
     np.testing.assert_allclose(gdata.stats_from_json(meta["stats"]).X.std, pol.stats.X.std)
 
 
+def test_cond_rates_off_the_network_ignores_the_boundary_rates(dataset, tmp_path):
+    """With ``cond_rates=False`` the denoiser's output is blind to the boundary's rates (only the
+    decoder meets them); with the default it is not. The flag survives a save/load, and a config
+    saved before the flag existed loads with the default."""
+    stats = gdata.compute_stats(dataset)
+    b = gdata.take(dataset.boundary, np.arange(NS))
+    b_fast = b.replace(pdot=b.pdot + 0.05)
+    obs = dataset.obs[:NS]
+    z = jax.random.normal(jax.random.PRNGKey(2), (NS, H, gip.DIM))
+    k = jnp.full((NS,), 5, jnp.int32)
+    outs = {}
+    for flag in (True, False):
+        cfg = gp.PolicyConfig(**{**CFG.__dict__, "cond_rates": flag})
+        pol = gp.init_policy(jax.random.PRNGKey(0), cfg, stats)
+        assert gp._cond(cfg, stats, obs, b).shape == (NS, gp.cond_dim(cfg))
+        net = gp.make_network(cfg)
+        outs[flag] = [net.apply(pol.variables, z, k, gp._cond(cfg, stats, obs, bb)) for bb in (b, b_fast)]
+    assert float(jnp.abs(outs[True][0] - outs[True][1]).max()) > 1e-4
+    np.testing.assert_array_equal(outs[False][0], outs[False][1])
+    cfg = gp.PolicyConfig(**{**CFG.__dict__, "cond_rates": False})
+    gp.save_policy(str(tmp_path / "p"), gp.init_policy(jax.random.PRNGKey(0), cfg, stats))
+    assert gp.load_policy(str(tmp_path / "p"))[0].config.cond_rates is False
+    old = {k: v for k, v in CFG.to_json().items() if k != "cond_rates"}
+    assert gp.PolicyConfig.from_json(old).cond_rates is True
+
+
 @pytest.mark.slow
 def test_dp_variant_shapes_and_training(dataset):
     cfg = gp.PolicyConfig(**{**CFG.__dict__, "head": "trajectory"})

@@ -33,6 +33,9 @@ DEFAULTS = {
         "ddim_steps": 8,        # sampling steps at execution
         "down_dims": [32, 64],  # U-Net widths
         "obs_embed": 64,
+        "cond_rates": True,     # network sees the boundary's rates (GIPD and DP); False: observation only
+                                # (BoxFlip default preset, 6 trainings: GIPD 59/300 nominal, 6/120 heavy
+                                # without them vs 135/300, 35/120 with them)
         "k_ref": 1500.0,        # N/m, unit of the GIP stiffness channel
         "chain_rates": "pose",  # rates the next plan's boundary inherits: "pose" (K, n: values only) or "all"
         "anchor": "reference",  # where each plan starts: "reference" (previous plan's end) or "measured" (TCP pose)

@@ -399,7 +399,8 @@ def _policy_config(ctx: Context, head: str, obs_dim: int, cfg_gip) -> gpolicy.Po
     return gpolicy.PolicyConfig(obs_dim=obs_dim, h_o=int(p["obs_history"]), horizon=int(p["horizon"]),
                                 dt=ctx.task.policy_dt, gip=cfg_gip, head=head,
                                 diffusion_steps=int(p["diffusion_steps"]), sample_steps=int(p["ddim_steps"]),
-                                down_dims=tuple(int(d) for d in p["down_dims"]), obs_embed_dim=int(p["obs_embed"]))
+                                down_dims=tuple(int(d) for d in p["down_dims"]), obs_embed_dim=int(p["obs_embed"]),
+                                cond_rates=bool(p["cond_rates"]))
 
 
 def _train_cfg(ctx: Context, seed_name: str) -> tr.TrainConfig:

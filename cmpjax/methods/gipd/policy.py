@@ -48,6 +48,9 @@ class PolicyConfig:
       diffusion_steps, schedule: training noise levels, ``"cosine"`` or ``"linear"``.
       sample_steps, method: default reverse process (DDIM with 8 steps).
       down_dims, step_embed_dim, obs_embed_dim, kernel_size, n_groups, head_hidden: network sizes.
+      cond_rates: condition the network on the boundary's rates (``Xdot_b``, 15 values) besides the
+        observation history. The decoder meets them either way (eq. 8); without them the network
+        cannot copy the previous plan's speed into the next one.
     """
 
     obs_dim: int
@@ -66,6 +69,7 @@ class PolicyConfig:
     kernel_size: int = 5
     n_groups: int = 8
     head_hidden: tuple = (256,)
+    cond_rates: bool = True
 
     def __post_init__(self):
         if self.head not in HEADS:
@@ -126,10 +130,17 @@ class Policy:
     config: PolicyConfig = struct.field(pytree_node=False)
 
 
+def cond_dim(config: PolicyConfig) -> int:
+    """Width of the network conditioning: ``h_o D`` (+ 15 boundary rates with ``cond_rates``)."""
+    return config.h_o * config.obs_dim + (gip.DIM if config.cond_rates else 0)
+
+
 def _cond(config: PolicyConfig, stats: gdata.Stats, obs, b: gip.GIPBoundary):
-    """Network conditioning ``(..., h_o D + 15)``: standardised history and boundary velocities."""
+    """Network conditioning ``(..., cond_dim)``: standardised history (and boundary velocities)."""
     o = stats.obs.normalize(obs)
     o = o.reshape(o.shape[:-2] + (-1,))
+    if not config.cond_rates:
+        return o
     _, xd = gip.boundary_coords(b)
     return jnp.concatenate([o, xd.astype(o.dtype)], axis=-1)
 
@@ -183,7 +194,7 @@ def init_policy(key, config: PolicyConfig, stats: gdata.Stats) -> Policy:
     """Fresh network variables for ``config`` (see :func:`cmpjax.learn.nets.init_params`)."""
     _check_stats(config, stats)
     z = jnp.zeros((1, config.horizon, config.state_dim))
-    cond = jnp.zeros((1, config.h_o * config.obs_dim + gip.DIM))
+    cond = jnp.zeros((1, cond_dim(config)))
     return Policy(variables=nets.init_params(make_network(config), key, z, jnp.zeros(1, jnp.int32), cond),
                   stats=stats, config=config)
 
@@ -273,7 +284,7 @@ def load_policy(path) -> tuple[Policy, dict]:
 def init_shapes(config: PolicyConfig):
     """Abstract shapes of the network variables of ``config`` (no compile)."""
     z = jnp.zeros((1, config.horizon, config.state_dim))
-    cond = jnp.zeros((1, config.h_o * config.obs_dim + gip.DIM))
+    cond = jnp.zeros((1, cond_dim(config)))
     return jax.eval_shape(make_network(config).init, jax.random.PRNGKey(0), z, jnp.zeros(1, jnp.int32), cond)
 
 
