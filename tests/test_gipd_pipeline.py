@@ -128,6 +128,53 @@ def test_reuse_data_retrains_on_the_same_data(run_dir, tmp_path):
     assert len(list((tmp_path / "gipd_boxflip").iterdir())) == n_runs   # no run folder made
 
 
+def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
+    """A DP-only run on the same data (--reuse-data, eval.methods=[dp]) trains the same weights and
+    scores the same evaluation cells as the all-methods run; merged with that run's GIPD+ACP half,
+    experiments/gipd_merge.py writes the all-methods report. Mismatched runs are refused by name."""
+    import importlib.util
+    import shutil
+    import jax
+    import numpy as np
+    import yaml
+    from cmpjax.methods.gipd import policy as gpolicy
+    from cmpjax.methods.gipd.merge import merge_runs
+    dp = Path(experiment.main("boxflip", ["--out", str(tmp_path / "dp"), "--reuse-data", str(run_dir), *TINY,
+                                          "eval.methods=[dp]"], config_dir=ROOT / "configs" / "gipd"))
+    full = json.loads((run_dir / "metrics.json").read_text())
+    a = jax.tree_util.tree_leaves(gpolicy.load_policy(str(run_dir / "data" / "policy_dp"))[0].variables)
+    b = jax.tree_util.tree_leaves(gpolicy.load_policy(str(dp / "data" / "policy_dp"))[0].variables)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    half = tmp_path / "gipd_acp"
+    shutil.copytree(run_dir, half)
+    cfg = yaml.safe_load((half / "config.yaml").read_text())
+    cfg["eval"]["methods"] = ["gipd", "acp"]
+    (half / "config.yaml").write_text(yaml.safe_dump(cfg))
+    m = json.loads((half / "metrics.json").read_text())
+    for sec in (m["train"], m["select"], m["eval"]["nominal"], m["eval"]["challenging"]):
+        sec.pop("dp")
+    (half / "metrics.json").write_text(json.dumps(m))
+    spec = importlib.util.spec_from_file_location("gipd_merge", ROOT / "experiments" / "gipd_merge.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = Path(mod.main([str(dp), str(half), "--out", str(tmp_path / "merged")]))
+    merged = json.loads((out / "metrics.json").read_text())
+    assert merged["eval"] == full["eval"] and merged["select"] == full["select"]
+    assert list(merged["eval"]["nominal"]) == ["gipd", "acp", "dp"]
+    assert merged["merged_from"]["dp"] == str(dp) and (out / "fig4_gipd_rollout.png").is_file()
+    assert (out / "tables.md").read_text().split("### Per-trial")[0] == (run_dir / "tables.md").read_text().split("### Per-trial")[0]
+    with pytest.raises(ValueError, match="'dp' is in both"):
+        merge_runs([str(run_dir), str(dp)], str(tmp_path / "m2"))
+    cfg["seed"] = 4
+    (half / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ValueError, match=r"in \['seed'\]"):
+        merge_runs([str(dp), str(half)], str(tmp_path / "m3"))
+    with pytest.raises(FileExistsError, match="already holds a report"):
+        merge_runs([str(dp)], str(out))
+    with pytest.raises(FileNotFoundError, match="no config.yaml"):
+        merge_runs([str(tmp_path)], str(tmp_path / "m4"))
+
+
 def test_bad_input_is_named(tmp_path):
     with pytest.raises(ValueError, match="unknown config key 'train.step'"):
         experiment.main("boxflip", ["--out", str(tmp_path), "train.step=3"], config_dir=ROOT / "configs" / "gipd")

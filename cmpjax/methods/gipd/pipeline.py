@@ -553,10 +553,19 @@ def stage_eval(ctx: Context, method: str, condition: str, n: int) -> dict:
 # ------------------------------------------------------------------------------------------------
 def write_report(ctx: Context, results: dict) -> str:
     """Tables II-IV (Markdown), metrics JSON and the Fig. 4-style plot; returns the Markdown."""
-    task = ctx.task.name
-    cfg = ctx.cfg
-    seeds = f"seed {cfg['seed']}" + ("" if ctx.train_seed == cfg["seed"] else f" (train seed {ctx.train_seed})")
-    caption = (f"cmpjax simulation, task {task}, backend {ctx.backend_kind} on {ctx.device}, {seeds}, "
+    info = {"task": ctx.task.name, "backend": ctx.backend_kind, "device": ctx.device, "seed": ctx.cfg["seed"],
+            "train_seed": ctx.train_seed}
+    return render_report(ctx.run_dir, ctx.cfg, info, results, ctx.path("eval_gipd_nominal.npz"))
+
+
+def render_report(run_dir: str, cfg: dict, info: dict, results: dict, gipd_log: str | None) -> str:
+    """:func:`write_report` from saved pieces: ``info`` holds ``task, backend, device, seed,
+    train_seed``; ``gipd_log`` is GIPD's nominal evaluation log (``eval_gipd_nominal.npz``) for the
+    Fig. 4 plot. Writes ``tables.md``, ``metrics.json`` (``info`` + ``results``) and the plot into
+    ``run_dir``; returns the Markdown."""
+    task = info["task"]
+    seeds = f"seed {cfg['seed']}" + ("" if info["train_seed"] == cfg["seed"] else f" (train seed {info['train_seed']})")
+    caption = (f"cmpjax simulation, task {task}, backend {info['backend']} on {info['device']}, {seeds}, "
                f"{cfg['demos']['n']} expert demos, {cfg['eval']['nominal_trials']} nominal / "
                f"{cfg['eval']['challenging_trials']} challenging trials per method")
     tm = results["timing"]
@@ -586,14 +595,12 @@ def write_report(ctx: Context, results: dict) -> str:
         f"### Checkpoint selection (nominal validation worlds, not the evaluation worlds)\n\n{picked}\n",
         f"### Curriculum\n\n```json\n{json.dumps(results['curriculum'], indent=1)}\n```\n",
     ])
-    atomic_write_text(os.path.join(ctx.run_dir, "tables.md"), md)
-    atomic_write_json(os.path.join(ctx.run_dir, "metrics.json"),
-                      {"task": task, "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg["seed"],
-                       "train_seed": ctx.train_seed, **results})
-    if cfg["eval"]["plot"] and "gipd" in results["eval"]["nominal"]:
+    atomic_write_text(os.path.join(run_dir, "tables.md"), md)
+    atomic_write_json(os.path.join(run_dir, "metrics.json"), {**info, **results})
+    if cfg["eval"]["plot"] and "gipd" in results["eval"]["nominal"] and gipd_log is not None:
         from cmpjax.eval import plots
-        eps = Episodes.load(ctx.path("eval_gipd_nominal.npz"))
-        plots.gip_rollout_figure(eps, 0, os.path.join(ctx.run_dir, "fig4_gipd_rollout.png"), title=f"GIPD {task}")
+        plots.gip_rollout_figure(Episodes.load(gipd_log), 0, os.path.join(run_dir, "fig4_gipd_rollout.png"),
+                                 title=f"GIPD {task}")
     return md
 
 

@@ -1,0 +1,77 @@
+"""One comparison report from per-method GIPD runs (Tables II-IV over all their methods).
+
+The methods of one comparison may train and evaluate as separate processes, e.g. side by side on
+one GPU: ``--reuse-data DATA_RUN eval.methods=[gipd]``, ``[acp]``, ``[dp]``, each under its own
+``--out``. A method's training seed and its evaluation worlds depend on the run's seeds and the
+method's name only (``Context.key_for``, ``_train_cfg``), never on which other methods the run
+holds, so such runs give the numbers one run of all methods gives. :func:`merge_runs` checks that
+the runs really are one comparison (same config but ``eval.methods``, same data-stage results,
+same backend and device, each method once) and writes the combined ``tables.md``,
+``metrics.json`` (with ``merged_from``), ``config.yaml`` and the Fig. 4 plot into a new folder.
+"""
+from __future__ import annotations
+
+import copy
+import os
+
+from cmpjax.io import config as config_io
+from cmpjax.io import runs
+from cmpjax.methods.gipd.defaults import DEFAULTS
+from cmpjax.methods.gipd.pipeline import DATA_STAGES, render_report
+
+INFO_KEYS = ("task", "backend", "device", "seed", "train_seed")
+
+
+def _load(run_dir: str) -> tuple[dict, dict]:
+    for name in ("config.yaml", "metrics.json"):
+        if not os.path.isfile(os.path.join(run_dir, name)):
+            raise FileNotFoundError(f"{run_dir}: no {name} (not a finished GIPD run)")
+    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(os.path.join(run_dir, "config.yaml")),
+                          where=f"{run_dir}/config.yaml")
+    return cfg, runs.read_json(os.path.join(run_dir, "metrics.json"))
+
+
+def merge_runs(run_dirs, out_dir: str) -> str:
+    """Merge finished runs ``run_dirs`` (each evaluating some of the methods) into ``out_dir``.
+
+    Raises:
+      FileNotFoundError: a folder is not a finished run. ValueError: the runs differ in a config
+        key other than ``eval.methods``, in their data stages' results or in ``INFO_KEYS``, or a
+        method appears in two runs. Returns the Markdown report.
+    """
+    run_dirs = list(run_dirs)
+    if not run_dirs:
+        raise ValueError("merge_runs needs at least one run folder")
+    if os.path.exists(os.path.join(out_dir, "metrics.json")):
+        raise FileExistsError(f"{out_dir} already holds a report; choose another --out")
+    loaded = [_load(d) for d in run_dirs]
+    cfg0, m0 = loaded[0]
+    owner: dict[str, str] = {}
+    for d, (cfg, m) in zip(run_dirs, loaded):
+        clash = [k for k in config_io.differences(cfg0, cfg) if k != "eval.methods"]
+        if clash:
+            raise ValueError(f"{d} differs from {run_dirs[0]} in {clash}: not one comparison")
+        for k in (*INFO_KEYS, *DATA_STAGES):
+            if m.get(k) != m0.get(k):
+                raise ValueError(f"{d} differs from {run_dirs[0]} in {k!r} "
+                                 f"({m.get(k)!r} vs {m0.get(k)!r}): not one comparison")
+        for meth in m["eval"]["nominal"]:
+            if meth in owner:
+                raise ValueError(f"method {meth!r} is in both {owner[meth]} and {d}")
+            owner[meth] = d
+    order = [x for x in DEFAULTS["eval"]["methods"] if x in owner]
+    metrics = {d: m for d, (_, m) in zip(run_dirs, loaded)}
+    results = {k: m0[k] for k in DATA_STAGES}
+    for section in ("train", "select"):
+        results[section] = {x: metrics[owner[x]][section][x] for x in order if x in metrics[owner[x]][section]}
+    results["eval"] = {c: {x: metrics[owner[x]]["eval"][c][x] for x in order} for c in ("nominal", "challenging")}
+    cfg = copy.deepcopy(cfg0)
+    cfg["eval"]["methods"] = order
+    os.makedirs(out_dir, exist_ok=True)
+    runs.atomic_write_text(os.path.join(out_dir, "config.yaml"), config_io.dump_yaml(cfg))
+    info = {k: m0[k] for k in INFO_KEYS}
+    info["merged_from"] = {x: os.path.abspath(owner[x]) for x in order}
+    gipd_log = os.path.join(owner["gipd"], "data", "eval_gipd_nominal.npz") if "gipd" in owner else None
+    if gipd_log is not None and not os.path.isfile(gipd_log):
+        gipd_log = None   # evaluation logs not kept (e.g. an unpacked run.tgz): no Fig. 4 plot
+    return render_report(out_dir, cfg, info, results, gipd_log)
