@@ -23,8 +23,8 @@ from cmpjax.methods.gipd import pipeline
 from cmpjax.methods.gipd.defaults import DEFAULTS
 
 # Settings read only at execution time (prefixes): changing them needs no retraining.
-EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.chain_rates", "executor.", "impedance.", "dp.stiffness",
-                  "acp.max_pos_step", "acp.max_rot_step")
+EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.chain_rates", "policy.ddim_steps", "executor.",
+                  "impedance.", "dp.stiffness", "acp.max_pos_step", "acp.max_rot_step")
 
 
 def main(argv=None) -> dict:

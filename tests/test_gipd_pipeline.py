@@ -244,3 +244,28 @@ def test_unknown_method_is_named(run_dir):
         pipeline.method_policy(ctx, "bc", 2, model=object())
     with pytest.raises(ValueError, match="unknown method 'bc'"):
         pipeline.load_method(ctx, "bc")
+
+
+def test_sampling_steps_are_an_execution_setting(run_dir):
+    """``policy.ddim_steps`` of the run's config (not the value saved with the weights) sets every
+    method's reverse steps at execution, so experiments/gipd_checkpoints.py can override it."""
+    import copy
+    import jax
+    import numpy as np
+    from cmpjax.io import config as config_io
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.defaults import DEFAULTS
+    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(str(run_dir / "config.yaml")))
+    plans = {}
+    for steps in (1, 2):
+        c = copy.deepcopy(cfg)
+        c["policy"]["ddim_steps"] = steps
+        ctx = pipeline.Context(c, str(run_dir), print)
+        be = ctx.backend("nominal")
+        obs0 = be.observe(be.reset(ctx.task.sample_physics(jax.random.PRNGKey(0), 2, "nominal")))
+        for method in ("gipd", "dp"):
+            fn, ps0, _, _ = pipeline.method_policy(ctx, method, 2)
+            plans[method, steps] = np.asarray(jax.vmap(lambda ps, o: fn(ps, o, jax.random.PRNGKey(3))[1].p)(ps0, obs0))
+        assert pipeline.method_policy(ctx, "acp", 2)[2].params.sample_steps == steps
+    for method in ("gipd", "dp"):
+        assert np.abs(plans[method, 1] - plans[method, 2]).max() > 1e-6, method

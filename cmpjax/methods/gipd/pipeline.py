@@ -470,6 +470,7 @@ def method_policy(ctx: Context, method: str, B: int, model=None):
     n0 = jnp.asarray(_n0(ctx), jnp.float32)
     k_ref = float(ctx.cfg["policy"]["k_ref"])
     clip = bool(ctx.cfg["policy"]["clip_stiffness"])
+    steps = int(ctx.cfg["policy"]["ddim_steps"])   # sampling steps: an execution setting (any <= diffusion_steps)
     if method in ("gipd", "dp"):
         pol = model
         if method == "gipd":
@@ -479,13 +480,14 @@ def method_policy(ctx: Context, method: str, B: int, model=None):
             k_bounds = (lab["k_min"], max(lab["k_max"], lab["k_perp"])) if clip else None
             fn = ex.gipd_policy(ctx.task, pol, a_model, z_model, ctx.ticks, ctx.task.control_dt, k_ref,
                                 chain_rates=ctx.cfg["policy"]["chain_rates"], k_bounds=k_bounds,
-                                anchor=ctx.cfg["policy"]["anchor"])
+                                anchor=ctx.cfg["policy"]["anchor"], steps=steps)
         else:
             K0 = ctx.cfg["dp"]["stiffness"] / k_ref * jnp.eye(3)
-            fn = ex.dp_policy(ctx.task, pol, ctx.ticks, ctx.task.control_dt, ctx.cfg["dp"]["stiffness"])
+            fn = ex.dp_policy(ctx.task, pol, ctx.ticks, ctx.task.control_dt, ctx.cfg["dp"]["stiffness"], steps=steps)
         ps0 = _batched(ex.init_boundary_state(h_o, obs_dim, K0, n0), B)
         return fn, ps0, None, None
-    init, fn = acp_lib.make_executor(model, ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"], ctx.task, clip)
+    init, fn = acp_lib.make_executor(model.replace(sample_steps=steps), ctx.cfg["acp"], ctx.cfg["impedance"]["k_rot"],
+                                     ctx.task, clip)
     return _hold, jnp.zeros((B,)), fn, _batched(init(), B)
 
 
