@@ -7,7 +7,9 @@
 # dataset building, compiles, validation and saving. Its held-out loss bottomed out at 1500-2000
 # steps (0.0126) and rose to 0.0184 by 6000, hence 2000 steps here.
 # Not yet run end to end. Expected: data ~400 s, training 3 x ~300 s, evaluation 6 x ~100 s (one
-# compile per method and condition): ~30 min, i.e. four back-to-back device calls with RESUME=1.
+# compile per method and condition): ~30 min, i.e. four back-to-back device calls with RESUME=1;
+# with the data stages restored and PARALLEL=1 (one process per method side by side on the GPU,
+# then experiments/gipd_merge.py) an estimated 8-10 min (not yet measured).
 backend: mjx
 n_threads: 16
 demos:
