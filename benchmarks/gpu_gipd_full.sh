@@ -46,7 +46,9 @@ else
   pack="gipd_boxflip/$(basename "$run")"
 fi
 cp "$run/tables.md" "$run/metrics.json" "$run/fig4_gipd_rollout.png" "$out/" 2>/dev/null
-if [ -f "$run/metrics.json" ] && [ -n "${SWEEP:-}" ]; then
+if [ -n "${SWEEP:-}" ] && [ -n "${PARALLEL:-}" ]; then
+  echo "[gpu_gipd_full] SWEEP skipped: the merged report holds no policies (sweep a per-method run)" >> "$out/gipd_full.log"
+elif [ -f "$run/metrics.json" ] && [ -n "${SWEEP:-}" ]; then
   t0=$(date +%s)
   timeout "${3:-120}" python experiments/sweep.py --out $runs backend=mjx ${SWEEP_ARGS:-} > "$out/sweep_mjx.log" 2>&1
   echo "[gpu_gipd_full] sweep rc=$? wall=$(( $(date +%s) - t0 )) s" >> "$out/sweep_mjx.log"

@@ -22,6 +22,15 @@ TINY = ["demos.n=3", "eval.nominal_trials=2",
         "select.trials=1", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
 
 
+def _script(name):
+    """Import ``experiments/<name>.py`` (not a package) as a module."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
@@ -67,10 +76,7 @@ def test_checkpoint_selection(run_dir):
 def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
     """experiments/gipd_checkpoints.py re-evaluates every checkpoint on the run's evaluation worlds;
     the selected checkpoint reproduces the run's own Table III cell exactly (same worlds, keys)."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("gipd_checkpoints", ROOT / "experiments" / "gipd_checkpoints.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _script("gipd_checkpoints")
     out = mod.main([str(run_dir), "--methods", "gipd", "--challenging", "0"])
     m = json.loads((run_dir / "metrics.json").read_text())
     rows = out["methods"]["gipd"]
@@ -132,7 +138,6 @@ def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
     """A DP-only run on the same data (--reuse-data, eval.methods=[dp]) trains the same weights and
     scores the same evaluation cells as the all-methods run; merged with that run's GIPD+ACP half,
     experiments/gipd_merge.py writes the all-methods report. Mismatched runs are refused by name."""
-    import importlib.util
     import shutil
     import jax
     import numpy as np
@@ -154,10 +159,7 @@ def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
     for sec in (m["train"], m["select"], m["eval"]["nominal"], m["eval"]["challenging"]):
         sec.pop("dp")
     (half / "metrics.json").write_text(json.dumps(m))
-    spec = importlib.util.spec_from_file_location("gipd_merge", ROOT / "experiments" / "gipd_merge.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    out = Path(mod.main([str(dp), str(half), "--out", str(tmp_path / "merged")]))
+    out = Path(_script("gipd_merge").main([str(dp), str(half), "--out", str(tmp_path / "merged")]))
     merged = json.loads((out / "metrics.json").read_text())
     assert merged["eval"] == full["eval"] and merged["select"] == full["select"]
     assert list(merged["eval"]["nominal"]) == ["gipd", "acp", "dp"]
