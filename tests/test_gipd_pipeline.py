@@ -271,3 +271,36 @@ def test_sampling_steps_are_an_execution_setting(run_dir):
         assert pipeline.method_policy(ctx, "acp", 2)[2].params.sample_steps == steps
     for method in ("gipd", "dp"):
         assert np.abs(plans[method, 1] - plans[method, 2]).max() > 1e-6, method
+
+
+def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
+    """``split_seed`` alone sets the policies' validation episodes (GIPD/DP and ACP): at a fixed
+    split seed two train seeds validate on the same windows, another split seed on other ones, and
+    by default the split follows ``train_seed`` as before. Training itself is cut off at tr.train."""
+    import numpy as np
+    from cmpjax.io import config as config_io
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.defaults import DEFAULTS
+
+    class Captured(Exception):
+        pass
+
+    def capture(loss, variables, train_data, cfg, val_data=None, **kw):
+        raise Captured(np.asarray(val_data["hist"] if isinstance(val_data, dict) else val_data.obs))
+
+    monkeypatch.setattr(pipeline.tr, "train", capture)
+    saved = config_io.load_yaml(run_dir / "config.yaml")
+
+    def val_windows(method, **seeds):
+        cfg = config_io.merge(DEFAULTS, {**saved, **seeds})
+        ctx = pipeline.Context(cfg, str(run_dir), log=lambda m: None)
+        with pytest.raises(Captured) as e:
+            pipeline.stage_train_acp(ctx) if method == "acp" else pipeline.stage_train_diffusion(ctx, method)
+        return e.value.args[0]
+
+    for method in ("dp", "acp"):
+        a = val_windows(method, train_seed=1, split_seed=4)
+        assert np.array_equal(a, val_windows(method, train_seed=2, split_seed=4))
+        others = [val_windows(method, train_seed=1, split_seed=s) for s in range(5)]
+        assert any(o.shape != a.shape or not np.array_equal(o, a) for o in others)
+        assert np.array_equal(val_windows(method, train_seed=3), val_windows(method, train_seed=5, split_seed=3))

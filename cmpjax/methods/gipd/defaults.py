@@ -9,6 +9,8 @@ DEFAULTS = {
     "task": "boxflip",
     "seed": 0,                  # worlds, demonstrations, curriculum and timing classifiers
     "train_seed": None,         # network init, validation split, minibatches; None = seed
+    "split_seed": None,         # validation split of the policy trainings alone; None = train_seed
+                                # (fix it to vary only init and minibatches across train seeds)
     "backend": "auto",          # mujoco | mjx | auto (mjx when JAX sees a GPU)
     "n_threads": 2,             # C-engine worker threads (mujoco backend)
     "episode_s": None,          # episode length [s]; None = the task's own (smoke tests shorten it)

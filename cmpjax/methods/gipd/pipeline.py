@@ -56,7 +56,7 @@ CHALLENGING = {"boxflip": "heavy", "mcb": "low_friction", "lego": "diagonal"}
 # data stage reads: TRAINING_KEYS (prefixes), except policy.obs_history (the classifiers' history).
 DATA_STAGES = ("demos", "labels", "curriculum", "timing")
 DATA_FILES = ("demos.npz", "labels.npz", "replay.npz", "curriculum_*.npz", "timing_models.npz")
-TRAINING_KEYS = ("train_seed", "n_threads", "train.", "select.", "eval.", "acp.", "dp.", "policy.")
+TRAINING_KEYS = ("train_seed", "split_seed", "n_threads", "train.", "select.", "eval.", "acp.", "dp.", "policy.")
 
 
 class Context:
@@ -81,6 +81,8 @@ class Context:
         ts = cfg["train_seed"]
         self.train_seed = int(cfg["seed"] if ts is None else ts)
         self.train_key = jax.random.PRNGKey(self.train_seed)
+        ss = cfg["split_seed"]
+        self.split_seed = self.train_seed if ss is None else int(ss)
         self._backends: dict = {}
         kind = backends.default_kind() if cfg["backend"] == "auto" else cfg["backend"]
         self.backend_kind = kind
@@ -91,7 +93,8 @@ class Context:
 
     def key_for(self, name: str, train: bool = False) -> jax.Array:
         """A key named ``name``, from ``seed`` (worlds, data stages) or, with ``train=True``, from
-        ``train_seed`` (network init, validation split, minibatches, diffusion noise)."""
+        ``train_seed`` (network init, minibatches, diffusion noise; the policies' validation split
+        follows ``split_seed``, which defaults to ``train_seed``)."""
         base = self.train_key if train else self.key
         return jax.random.fold_in(base, sum(ord(c) * 131 ** i for i, c in enumerate(name)) % (2 ** 31))
 
@@ -416,7 +419,7 @@ def stage_train_diffusion(ctx: Context, method: str) -> dict:
     """Train the GIPD (``head="gip"``) or DP (``head="trajectory"``) diffusion policy."""
     head = "gip" if method == "gipd" else "trajectory"
     ds, cfg_gip = _dataset(ctx, "gip" if method == "gipd" else "dp")
-    train_ds, val_ds = gdata.split(ds, 0.2, ctx.train_seed)
+    train_ds, val_ds = gdata.split(ds, 0.2, ctx.split_seed)
     stats = gdata.compute_stats(train_ds)
     pcfg = _policy_config(ctx, head, int(ds.obs.shape[-1]), cfg_gip)
     pol = gpolicy.init_policy(ctx.key_for("init-" + method, train=True), pcfg, stats)
