@@ -10,7 +10,9 @@ execution settings (:data:`EXECUTION_KEYS`: the trained weights do not depend on
 execution change on the same policies and worlds, e.g. ``policy.clip_stiffness=true``.
 
     python experiments/gipd_checkpoints.py runs/gipd_boxflip/<ts> [--methods gipd,acp] [--nominal 50] \
-        [--challenging 20] [--steps all|saved|6,12] [--out checkpoints.json] [key=value ...]
+        [--challenging 20] [--steps all|saved|6,12] [--restart R] [--out checkpoints.json] [key=value ...]
+
+``--restart R`` looks at the checkpoints of training restart ``R`` (``select.restarts``; default 0, the first).
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--nominal", type=int, default=None, help="nominal trials (default: the run's; 0 skips)")
     ap.add_argument("--challenging", type=int, default=None, help="challenging trials (default: the run's; 0 skips)")
     ap.add_argument("--steps", default="all", help="all | saved (the run's selected policies) | comma list")
+    ap.add_argument("--restart", type=int, default=0, help="which training's checkpoints (select.restarts; 0: the first)")
     ap.add_argument("--out", default="checkpoints.json", help="JSON written into the run folder")
     ap.add_argument("overrides", nargs="*", help=f"execution settings key=value ({', '.join(EXECUTION_KEYS)})")
     args = ap.parse_intermixed_args(argv)
@@ -54,8 +57,11 @@ def main(argv=None) -> dict:
              if n > 0]
     out = {"run": os.path.abspath(args.run_dir), "overrides": list(args.overrides), "methods": {}}
     for method in methods:
-        model = pipeline.load_method(ctx, method)
-        mgr = checkpoints.Manager(ctx.path(f"ckpt_{method}"), keep=None)
+        tag = pipeline.restart_tag(method, args.restart)
+        if not os.path.isdir(ctx.path(f"ckpt_{tag}")):
+            raise SystemExit(f"{method} has no training restart {args.restart} in this run (no ckpt_{tag})")
+        model = pipeline.load_method(ctx, method) if args.steps == "saved" else pipeline.load_method(ctx, method, args.restart)
+        mgr = checkpoints.Manager(ctx.path(f"ckpt_{tag}"), keep=None)
         if args.steps == "saved":
             steps = ["saved"]
         else:

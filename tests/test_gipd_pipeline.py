@@ -304,3 +304,48 @@ def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
         others = [val_windows(method, train_seed=1, split_seed=s) for s in range(5)]
         assert any(o.shape != a.shape or not np.array_equal(o, a) for o in others)
         assert np.array_equal(val_windows(method, train_seed=3), val_windows(method, train_seed=5, split_seed=3))
+
+
+def test_restarts_retrain_until_validation_accepts(run_dir, tmp_path):
+    """select.restarts=3, select.accept=1.0 on the run's data (DP only): the first training is the
+    all-methods run's own (same selection scores); further trainings (fresh init, other weights)
+    run while no candidate passed every validation world, and the saved policy is the EMA of the
+    chosen training's selected checkpoint. A restart that beats the incumbent replaces the policy;
+    --resume reruns nothing; settings that cannot work are refused up front."""
+    import jax
+    import numpy as np
+    from cmpjax.io import checkpoints
+    from cmpjax.io import config as config_io
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.defaults import DEFAULTS
+    args = ["--reuse-data", str(run_dir), *TINY, "eval.methods=[dp]", "select.restarts=3", "select.accept=1.0",
+            "eval.nominal_trials=1", "eval.challenging_trials=1"]
+    new = Path(experiment.main("boxflip", ["--out", str(tmp_path), *args], config_dir=ROOT / "configs" / "gipd"))
+    sel = json.loads((new / "metrics.json").read_text())["select"]["dp"]
+    full = json.loads((run_dir / "metrics.json").read_text())["select"]["dp"]
+    assert sel["restarts"][0] == full
+    n_done = next((i + 1 for i, r in enumerate(sel["restarts"]) if r["best"] == r["n"]), 3)
+    assert len(sel["restarts"]) == n_done
+    stages = json.loads((new / "stages.json").read_text())
+    assert {f"train_dp_r{r}" for r in range(1, n_done)} <= set(stages) and f"train_dp_r{n_done}" not in stages
+    best = [r["best"] for r in sel["restarts"]]
+    assert sel["selected_restart"] == best.index(max(best))          # strictly better replaces; ties keep the earlier
+    leaves = lambda tag, step: jax.tree_util.tree_leaves(checkpoints.Manager(
+        str(new / "data" / f"ckpt_{tag}"), keep=None).restore(step)[0]["ema_params"])
+    saved = jax.tree_util.tree_leaves(checkpoints.restore(str(new / "data" / "policy_dp"))[0]["variables"])
+    chosen = pipeline.restart_tag("dp", sel["selected_restart"])
+    assert all(np.array_equal(x, y) for x, y in zip(leaves(chosen, sel["selected_step"]), saved))
+    if n_done > 1:
+        assert any(not np.allclose(x, y) for x, y in zip(leaves("dp", 12), leaves("dp_r1", 12)))
+        cfg = config_io.merge(DEFAULTS, config_io.load_yaml(new / "config.yaml"))
+        ctx = pipeline.Context(cfg, str(new), log=lambda m: None)
+        r1 = pipeline.stage_select(ctx, "dp", 1, incumbent=-1)
+        saved = jax.tree_util.tree_leaves(checkpoints.restore(str(new / "data" / "policy_dp"))[0]["variables"])
+        assert r1["saved"] and all(np.array_equal(x, y) for x, y in zip(leaves("dp_r1", r1["selected_step"]), saved))
+    experiment.main("boxflip", ["--resume", str(new)], config_dir=ROOT / "configs" / "gipd")
+    assert json.loads((new / "stages.json").read_text()) == stages
+    with pytest.raises(ValueError, match="needs select.trials > 0"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "select.restarts=2", "select.trials=0"],
+                        config_dir=ROOT / "configs" / "gipd")
+    with pytest.raises(ValueError, match="select.accept is a success fraction"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "select.accept=2"], config_dir=ROOT / "configs" / "gipd")

@@ -91,8 +91,9 @@ def actions(p, q, vt, k, pb, qb):
     return np.concatenate([p - pb, r, vt - p, np.log(k)[:, None]], -1)
 
 
-def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig) -> dict:
-    """Build the ACP dataset from the initial demonstrations, train, save ``policy_acp``."""
+def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> dict:
+    """Build the ACP dataset from the initial demonstrations, train, save ``policy_<tag>``
+    (checkpoints in ``ckpt_<tag>``; init key ``init-<tag>``)."""
     cfg = ctx.cfg
     c = cfg["acp"]
     H, h_o = int(cfg["policy"]["horizon"]), int(cfg["policy"]["obs_history"])
@@ -135,14 +136,14 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig) -> dict:
         return mse, {"mse": mse}
 
     cond0 = _cond(model, jnp.asarray(hist[:1]), jnp.asarray(buf[:1]))
-    variables = nets.init_params(net, ctx.key_for("init-acp", train=True), jnp.zeros((1, H, ACT_DIM)), jnp.zeros(1, jnp.int32),
+    variables = nets.init_params(net, ctx.key_for("init-" + tag, train=True), jnp.zeros((1, H, ACT_DIM)), jnp.zeros(1, jnp.int32),
                                  cond0)
-    ctx.log(f"  [train acp] {int(tr_i.sum())} train / {int(val_ep.sum())} val windows")
+    ctx.log(f"  [train {tag}] {int(tr_i.sum())} train / {int(val_ep.sum())} val windows")
     take = lambda m: {k: v[m] for k, v in data.items()}
     state, hist_tr = tr.train(loss_fn, variables, take(tr_i), train_cfg, val_data=take(val_ep) if val_ep.any() else None,
-                              ckpt_dir=ctx.path("ckpt_acp"), log=lambda m: ctx.log(f"  [train acp] {m}"))
+                              ckpt_dir=ctx.path(f"ckpt_{tag}"), log=lambda m: ctx.log(f"  [train {tag}] {m}"))
     model = model.replace(variables=state.ema_params)
-    save(ctx.path("policy_acp"), model)
+    save(ctx.path(f"policy_{tag}"), model)
     return {"windows": int(len(act)), "final_val": hist_tr["val"][-1] if hist_tr["val"] else None}
 
 

@@ -406,30 +406,40 @@ def _policy_config(ctx: Context, head: str, obs_dim: int, cfg_gip) -> gpolicy.Po
                                 cond_rates=bool(p["cond_rates"]))
 
 
-def _train_cfg(ctx: Context, seed_name: str) -> tr.TrainConfig:
+def restart_tag(method: str, restart: int) -> str:
+    """File tag of ``method``'s training number ``restart`` (0: ``method``; else ``<method>_r<restart>``):
+    its checkpoints are ``ckpt_<tag>``, its final weights ``policy_<tag>``."""
+    return method if restart == 0 else f"{method}_r{restart}"
+
+
+def _train_cfg(ctx: Context, seed_name: str, restart: int = 0) -> tr.TrainConfig:
+    """Training settings; restart ``r`` shifts the minibatch seed by ``1000 r``."""
     t = ctx.cfg["train"]
     return tr.TrainConfig(steps=int(t["steps"]), batch_size=int(t["batch_size"]), learning_rate=float(t["lr"]),
                           warmup_steps=int(t["warmup"]), ema_decay=float(t["ema"]),
-                          seed=ctx.train_seed + len(seed_name), log_every=max(1, int(t["steps"]) // 5),
+                          seed=ctx.train_seed + len(seed_name) + 1000 * restart, log_every=max(1, int(t["steps"]) // 5),
                           eval_every=int(t["val_every"]), ckpt_every=int(t["ckpt_every"]),
                           keep=max(3, int(ctx.cfg["select"]["candidates"])))
 
 
-def stage_train_diffusion(ctx: Context, method: str) -> dict:
-    """Train the GIPD (``head="gip"``) or DP (``head="trajectory"``) diffusion policy."""
+def stage_train_diffusion(ctx: Context, method: str, restart: int = 0) -> dict:
+    """Train the GIPD (``head="gip"``) or DP (``head="trajectory"``) diffusion policy; ``restart``
+    > 0 is a further training with its own init and minibatch seeds (same data and split), saved
+    under :func:`restart_tag`."""
     head = "gip" if method == "gipd" else "trajectory"
+    tag = restart_tag(method, restart)
     ds, cfg_gip = _dataset(ctx, "gip" if method == "gipd" else "dp")
     train_ds, val_ds = gdata.split(ds, 0.2, ctx.split_seed)
     stats = gdata.compute_stats(train_ds)
     pcfg = _policy_config(ctx, head, int(ds.obs.shape[-1]), cfg_gip)
-    pol = gpolicy.init_policy(ctx.key_for("init-" + method, train=True), pcfg, stats)
-    ctx.log(f"  [train {method}] {train_ds.size} train / {val_ds.size} val windows")
-    state, hist = tr.train(gpolicy.make_loss(pcfg, stats), pol.variables, train_ds, _train_cfg(ctx, method),
-                           val_data=val_ds, ckpt_dir=ctx.path(f"ckpt_{method}"),
+    pol = gpolicy.init_policy(ctx.key_for("init-" + tag, train=True), pcfg, stats)
+    ctx.log(f"  [train {tag}] {train_ds.size} train / {val_ds.size} val windows")
+    state, hist = tr.train(gpolicy.make_loss(pcfg, stats), pol.variables, train_ds, _train_cfg(ctx, method, restart),
+                           val_data=val_ds, ckpt_dir=ctx.path(f"ckpt_{tag}"),
                            metadata={"config": pcfg.to_json(), "stats": gdata.stats_to_json(stats)},
-                           log=lambda m: ctx.log(f"  [train {method}] {m}"))
+                           log=lambda m: ctx.log(f"  [train {tag}] {m}"))
     final = pol.replace(variables=state.ema_params)
-    gpolicy.save_policy(ctx.path(f"policy_{method}"), final)
+    gpolicy.save_policy(ctx.path(f"policy_{tag}"), final)
     last_val = hist["val"][-1] if hist["val"] else None
     return {"windows": ds.size, "final_val": last_val, "resumed_from": hist["resumed_from"]}
 
@@ -440,12 +450,13 @@ def _n0(ctx: Context) -> np.ndarray:
     return n / np.linalg.norm(n)
 
 
-def load_method(ctx: Context, method: str):
-    """The saved trained model of ``method``: a ``gipd.policy.Policy`` (gipd, dp) or an ``ACPModel``."""
+def load_method(ctx: Context, method: str, restart: int = 0):
+    """The saved trained model of ``method``: a ``gipd.policy.Policy`` (gipd, dp) or an ``ACPModel``.
+    ``restart`` > 0: the final weights of that further training (see :func:`restart_tag`)."""
     if method in ("gipd", "dp"):
-        return gpolicy.load_policy(ctx.path(f"policy_{method}"))[0]
+        return gpolicy.load_policy(ctx.path(f"policy_{restart_tag(method, restart)}"))[0]
     if method == "acp":
-        return acp_lib.load(ctx.path("policy_acp"))
+        return acp_lib.load(ctx.path(f"policy_{restart_tag(method, restart)}"))
     raise ValueError(f"unknown method {method!r}; known: gipd, dp, acp")
 
 
@@ -494,33 +505,48 @@ def method_policy(ctx: Context, method: str, B: int, model=None):
     return _hold, jnp.zeros((B,)), fn, _batched(init(), B)
 
 
-def stage_train_acp(ctx: Context) -> dict:
-    """ACP baseline on the initial demonstrations (GIPD Sec. IV-A/C)."""
+def stage_train_acp(ctx: Context, restart: int = 0) -> dict:
+    """ACP baseline on the initial demonstrations (GIPD Sec. IV-A/C); ``restart`` as in
+    :func:`stage_train_diffusion`."""
     demos = Episodes.load(ctx.path("demos.npz"))
-    return acp_lib.train_on_demos(ctx, demos, _train_cfg(ctx, "acp"))
+    return acp_lib.train_on_demos(ctx, demos, _train_cfg(ctx, "acp", restart), tag=restart_tag("acp", restart))
 
 
-def stage_select(ctx: Context, method: str) -> dict:
+def check_select(sel: dict) -> None:
+    """Clear errors for the ``select`` settings (before any stage runs)."""
+    n, n_cand, restarts, accept = (sel["trials"], sel["candidates"], sel["restarts"], sel["accept"])
+    if int(n) < 0 or int(n_cand) < 1 or int(restarts) < 1:
+        raise ValueError(f"select.trials must be >= 0, select.candidates and select.restarts >= 1; "
+                         f"got {n}, {n_cand} and {restarts}")
+    if int(restarts) > 1 and int(n) == 0:
+        raise ValueError(f"select.restarts={restarts} needs select.trials > 0: restarts are judged on the "
+                         "validation worlds")
+    if not 0.0 <= float(accept) <= 1.0:
+        raise ValueError(f"select.accept is a success fraction in [0, 1], got {accept}")
+
+
+def stage_select(ctx: Context, method: str, restart: int = 0, incumbent: int | None = None) -> dict:
     """Checkpoint choice by closed-loop success on validation worlds.
 
-    The last ``select.candidates`` checkpoints of ``method`` (their EMA weights, one every
-    ``train.ckpt_every`` steps) each run the same ``select.trials`` nominal worlds (key
-    ``select-nominal``, not the evaluation worlds' key) with the same rollout noise; the most
-    successful (ties: the later step) is saved as the method's policy. The evaluation worlds and
-    the challenging condition are never looked at. One rollout per candidate, all sharing one
-    compile (the policies are :class:`cmpjax.sim.rollout.ParamFn`s: weights are arguments).
+    The last ``select.candidates`` checkpoints of ``method``'s training ``restart`` (their EMA
+    weights, one every ``train.ckpt_every`` steps) each run the same ``select.trials`` nominal
+    worlds (key ``select-nominal``, not the evaluation worlds' key) with the same rollout noise; the
+    most successful (ties: the later step) is saved as the method's policy, for a restart only if
+    it has more successes than ``incumbent`` (the best of the earlier trainings). The evaluation
+    worlds and the challenging condition are never looked at. One rollout per candidate, all
+    sharing one compile (the policies are :class:`cmpjax.sim.rollout.ParamFn`s: weights are arguments).
 
     Returns:
-      ``{"n", "selected_step", "candidates": {step: successes}}``; ``selected_step`` is None (and the
-      final weights stay) when ``select.trials`` is 0.
+      ``{"n", "selected_step", "candidates": {step: successes}, "best", "saved"}`` (``best``: the
+      selected step's successes; ``saved``: whether it became the method's policy);
+      ``selected_step`` is None (and the final weights stay) when ``select.trials`` is 0.
     """
+    check_select(ctx.cfg["select"])
     n, n_cand = int(ctx.cfg["select"]["trials"]), int(ctx.cfg["select"]["candidates"])
-    if n < 0 or n_cand < 1:
-        raise ValueError(f"select.trials must be >= 0 and select.candidates >= 1, got {n} and {n_cand}")
     if n == 0:
         return {"n": 0, "selected_step": None, "candidates": {}}
-    model = load_method(ctx, method)
-    mgr = checkpoints.Manager(ctx.path(f"ckpt_{method}"), keep=None)
+    model = load_method(ctx, method, restart)
+    mgr = checkpoints.Manager(ctx.path(f"ckpt_{restart_tag(method, restart)}"), keep=None)
     steps = mgr.all_steps()[-n_cand:]
     physics = ctx.task.sample_physics(ctx.key_for("select-nominal"), n, "nominal")
     scores, best = {}, None
@@ -533,9 +559,42 @@ def stage_select(ctx: Context, method: str) -> dict:
         if best is None or scores[s] >= scores[best[0]]:
             best = (s, cand)
     mgr.close()
-    _save_method(ctx, method, best[1])
-    ctx.log(f"  [select {method}] step {best[0]} selected ({scores[best[0]]}/{n} validation successes)")
-    return {"n": n, "selected_step": int(best[0]), "candidates": {str(s): v for s, v in scores.items()}}
+    tag, saved = restart_tag(method, restart), restart == 0 or scores[best[0]] > incumbent
+    if saved:
+        _save_method(ctx, method, best[1])
+    ctx.log(f"  [select {tag}] step {best[0]}: {scores[best[0]]}/{n} validation successes"
+            + ("" if restart == 0 else f" ({'saved' if saved else 'kept the earlier'}: best before {incumbent})"))
+    return {"n": n, "selected_step": int(best[0]), "candidates": {str(s): v for s, v in scores.items()},
+            "best": scores[best[0]], "saved": bool(saved)}
+
+
+def train_and_select(ctx: Context, method: str, step: Callable[[str, Callable[[], dict]], dict]) -> tuple[dict, dict]:
+    """Train ``method`` and choose its policy (:func:`stage_select`), retraining with fresh init and
+    minibatch seeds while the best validation success fraction is below ``select.accept``, up to
+    ``select.restarts`` trainings in all. ``step(name, fn)`` runs a resumable stage.
+
+    Returns:
+      (train, select) results of the first training; with ``select.restarts`` > 1, ``select`` adds
+      ``"restarts"``: the select results of every training, and ``"selected_restart"``.
+    """
+    sel_cfg = ctx.cfg["select"]
+    check_select(sel_cfg)
+
+    def train(r):
+        return stage_train_acp(ctx, r) if method == "acp" else stage_train_diffusion(ctx, method, r)
+
+    train0 = step(f"train_{method}", lambda: train(0))
+    sel = [step(f"select_{method}", lambda: stage_select(ctx, method))]
+    n, restarts = int(sel_cfg["trials"]), int(sel_cfg["restarts"])
+    while len(sel) < restarts and max(r["best"] for r in sel) < float(sel_cfg["accept"]) * n:
+        r, best = len(sel), max(r["best"] for r in sel)
+        ctx.log(f"  [select {method}] best {best}/{n} < select.accept={sel_cfg['accept']}: training restart {r}")
+        step(f"train_{restart_tag(method, r)}", lambda r=r: train(r))
+        sel.append(step(f"select_{restart_tag(method, r)}", lambda r=r: stage_select(ctx, method, r, best)))
+    if restarts == 1:
+        return train0, sel[0]
+    chosen = max(i for i, r in enumerate(sel) if r["saved"])
+    return train0, {**sel[chosen], "restarts": sel, "selected_restart": chosen}
 
 
 def evaluate(ctx: Context, method: str, condition: str, n: int, model=None) -> Episodes:
@@ -586,10 +645,13 @@ def render_report(run_dir: str, cfg: dict, info: dict, results: dict, gipd_log: 
         [[names[m], c, ", ".join(f"{k}: {v}" for k, v in sorted(r["reasons"].items()))]
          for c in ("nominal", "challenging") for m, r in results["eval"][c].items()])
     sel = results.get("select", {})
+    per_step = lambda r: ", ".join(f"{k}: {v}/{r['n']}" for k, v in r["candidates"].items()) or "-"
     picked = tables.markdown_table(
         ["Method", "Validation successes per checkpoint step", "Selected step"],
-        [[names[m], ", ".join(f"{k}: {v}/{r['n']}" for k, v in r["candidates"].items()) or "-",
-          "final" if r["selected_step"] is None else str(r["selected_step"])] for m, r in sel.items()])
+        [[names[m] + ("" if i == 0 else f" (restart {i})"), per_step(ri),
+          ("final" if ri["selected_step"] is None else str(ri["selected_step"]))
+          + (" (policy)" if "restarts" in r and i == r["selected_restart"] else "")]
+         for m, r in sel.items() for i, ri in enumerate(r.get("restarts", [r]))])
     md = "\n".join([
         f"# GIPD {task}: results\n",
         f"### Table II: episode-grouped agreement of the timing predictors with curriculum labels\n\n{t2}\n\n_{caption}_\n",
@@ -638,6 +700,7 @@ def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = p
     """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
     ex.check_chain_rates(cfg["policy"]["chain_rates"], "policy.chain_rates")   # before any stage runs
     ex.check_anchor(cfg["policy"]["anchor"], "policy.anchor")
+    check_select(cfg["select"])
     ctx = Context(cfg, run_dir, log)
     log(f"[gipd] backend {ctx.backend_kind} on {ctx.device}; {cfg['demos']['n']} demos")
     results: dict = {}
@@ -657,9 +720,7 @@ def run_pipeline(cfg: dict, run_dir: str, stages, log: Callable[[str], None] = p
         raise ValueError(f"eval.methods has unknown entries {sorted(unknown)}; known: gipd, acp, dp")
     results["train"], results["select"] = {}, {}
     for m in methods:
-        fn = (lambda: stage_train_acp(ctx)) if m == "acp" else (lambda m=m: stage_train_diffusion(ctx, m))
-        results["train"][m] = step(f"train_{m}", fn)
-        results["select"][m] = step(f"select_{m}", lambda m=m: stage_select(ctx, m))
+        results["train"][m], results["select"][m] = train_and_select(ctx, m, step)
     results["eval"] = {"nominal": {}, "challenging": {}}
     for cond, n in (("nominal", cfg["eval"]["nominal_trials"]), ("challenging", cfg["eval"]["challenging_trials"])):
         for m in methods:
