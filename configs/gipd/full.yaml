@@ -6,10 +6,11 @@
 # GIPD training stage at 6000 steps took 425 s: ~195 s of steps by the logged 26 ms/step, the rest
 # dataset building, compiles, validation and saving. Its held-out loss bottomed out at 1500-2000
 # steps (0.0126) and rose to 0.0184 by 6000, hence 2000 steps here.
-# Not yet run end to end. Expected: data ~400 s, training 3 x ~300 s, evaluation 6 x ~100 s (one
-# compile per method and condition): ~30 min, i.e. four back-to-back device calls with RESUME=1;
-# with the data stages restored and PARALLEL=1 (one process per method side by side on the GPU,
-# then experiments/gipd_merge.py) an estimated 8-10 min (not yet measured).
+# End to end (2026-12-15, H200, commit 7b91d28): with the data stages restored, PARALLEL=1 trained
+# the three methods and ran their 3000 evaluation trials in 406 s. BoxFlip nominal GIPD / ACP / DP
+# 0 / 401 / 171 of 500, heavy 0 / 388 / 84: GIPD's single training stalled, and without selection
+# (trials: 0) nothing caught it. The default preset shows select.trials>0 with select.restarts=3
+# catching such trainings (README); not yet run at this size.
 backend: mjx
 n_threads: 16
 demos:
