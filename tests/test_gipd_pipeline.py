@@ -301,30 +301,31 @@ def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
     for method in ("dp", "acp"):
         a = val_windows(method, train_seed=1, split_seed=4)
         assert np.array_equal(a, val_windows(method, train_seed=2, split_seed=4))
-        others = [val_windows(method, train_seed=1, split_seed=s) for s in range(5)]
+        others = [val_windows(method, train_seed=1, split_seed=s) for s in (5, 6)]
         assert any(o.shape != a.shape or not np.array_equal(o, a) for o in others)
         assert np.array_equal(val_windows(method, train_seed=3), val_windows(method, train_seed=5, split_seed=3))
 
 
 def test_restarts_retrain_until_validation_accepts(run_dir, tmp_path):
-    """select.restarts=3, select.accept=1.0 on the run's data (DP only): the first training is the
-    all-methods run's own (same selection scores); further trainings (fresh init, other weights)
-    run while no candidate passed every validation world, and the saved policy is the EMA of the
-    chosen training's selected checkpoint. A restart that beats the incumbent replaces the policy;
-    --resume reruns nothing; settings that cannot work are refused up front."""
+    """select.restarts on the run's data (DP only). End to end: the first training is the
+    all-methods run's own (same selection scores), the trainings stop at the first one whose best
+    checkpoint passes select.accept of the validation worlds, the saved policy is the EMA of the
+    chosen training's selected checkpoint, and --resume reruns nothing. A restart trained on the
+    same data has other weights; its selection replaces the policy only when it beats the
+    incumbent. Settings that cannot work are refused up front."""
     import jax
     import numpy as np
     from cmpjax.io import checkpoints
     from cmpjax.io import config as config_io
     from cmpjax.methods.gipd import pipeline
     from cmpjax.methods.gipd.defaults import DEFAULTS
-    args = ["--reuse-data", str(run_dir), *TINY, "eval.methods=[dp]", "select.restarts=3", "select.accept=1.0",
+    args = ["--reuse-data", str(run_dir), *TINY, "eval.methods=[dp]", "select.restarts=2", "select.accept=1.0",
             "eval.nominal_trials=1", "eval.challenging_trials=1"]
     new = Path(experiment.main("boxflip", ["--out", str(tmp_path), *args], config_dir=ROOT / "configs" / "gipd"))
     sel = json.loads((new / "metrics.json").read_text())["select"]["dp"]
     full = json.loads((run_dir / "metrics.json").read_text())["select"]["dp"]
     assert sel["restarts"][0] == full
-    n_done = next((i + 1 for i, r in enumerate(sel["restarts"]) if r["best"] == r["n"]), 3)
+    n_done = next((i + 1 for i, r in enumerate(sel["restarts"]) if r["best"] == r["n"]), 2)
     assert len(sel["restarts"]) == n_done
     stages = json.loads((new / "stages.json").read_text())
     assert {f"train_dp_r{r}" for r in range(1, n_done)} <= set(stages) and f"train_dp_r{n_done}" not in stages
@@ -332,20 +333,60 @@ def test_restarts_retrain_until_validation_accepts(run_dir, tmp_path):
     assert sel["selected_restart"] == best.index(max(best))          # strictly better replaces; ties keep the earlier
     leaves = lambda tag, step: jax.tree_util.tree_leaves(checkpoints.Manager(
         str(new / "data" / f"ckpt_{tag}"), keep=None).restore(step)[0]["ema_params"])
-    saved = jax.tree_util.tree_leaves(checkpoints.restore(str(new / "data" / "policy_dp"))[0]["variables"])
+    policy = lambda: jax.tree_util.tree_leaves(checkpoints.restore(str(new / "data" / "policy_dp"))[0]["variables"])
+    same = lambda a, b: len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
     chosen = pipeline.restart_tag("dp", sel["selected_restart"])
-    assert all(np.array_equal(x, y) for x, y in zip(leaves(chosen, sel["selected_step"]), saved))
-    if n_done > 1:
-        assert any(not np.allclose(x, y) for x, y in zip(leaves("dp", 12), leaves("dp_r1", 12)))
-        cfg = config_io.merge(DEFAULTS, config_io.load_yaml(new / "config.yaml"))
-        ctx = pipeline.Context(cfg, str(new), log=lambda m: None)
-        r1 = pipeline.stage_select(ctx, "dp", 1, incumbent=-1)
-        saved = jax.tree_util.tree_leaves(checkpoints.restore(str(new / "data" / "policy_dp"))[0]["variables"])
-        assert r1["saved"] and all(np.array_equal(x, y) for x, y in zip(leaves("dp_r1", r1["selected_step"]), saved))
+    assert same(leaves(chosen, sel["selected_step"]), policy())
     experiment.main("boxflip", ["--resume", str(new)], config_dir=ROOT / "configs" / "gipd")
     assert json.loads((new / "stages.json").read_text()) == stages
+    # restart 1 stage by stage (the tiny DP may pass its one validation world, ending the loop above)
+    ctx = pipeline.Context(config_io.merge(DEFAULTS, config_io.load_yaml(new / "config.yaml")), str(new),
+                           log=lambda m: None)
+    if n_done == 1:
+        pipeline.stage_train_diffusion(ctx, "dp", 1)
+    assert any(not np.allclose(x, y) for x, y in zip(leaves("dp", 12), leaves("dp_r1", 12)))
+    before = policy()
+    kept = pipeline.stage_select(ctx, "dp", 1, incumbent=10 ** 6)
+    assert not kept["saved"] and same(policy(), before)
+    won = pipeline.stage_select(ctx, "dp", 1, incumbent=-1)
+    assert won["saved"] and same(leaves("dp_r1", won["selected_step"]), policy())
     with pytest.raises(ValueError, match="needs select.trials > 0"):
         experiment.main("boxflip", ["--out", str(tmp_path), "select.restarts=2", "select.trials=0"],
                         config_dir=ROOT / "configs" / "gipd")
     with pytest.raises(ValueError, match="select.accept is a success fraction"):
         experiment.main("boxflip", ["--out", str(tmp_path), "select.accept=2"], config_dir=ROOT / "configs" / "gipd")
+
+
+def test_restart_loop_follows_the_validation_scores(monkeypatch):
+    """train_and_select with scripted validation scores (10 worlds, accept 0.5, up to 3 trainings):
+    it trains again only while the best so far is below 5, passes the incumbent to each restart's
+    selection, and reports the last training whose selection was saved as the policy."""
+    from cmpjax.methods.gipd import pipeline
+
+    class Ctx:
+        cfg = {"select": {"trials": 10, "candidates": 3, "restarts": 3, "accept": 0.5}}
+        log = staticmethod(lambda m: None)
+
+    def run(scores):
+        names, incumbents = [], []
+
+        def select(ctx, method, restart=0, incumbent=None):
+            incumbents.append(incumbent)
+            b = scores[restart]
+            return {"n": 10, "selected_step": 6, "candidates": {"6": b}, "best": b,
+                    "saved": restart == 0 or b > incumbent}
+
+        monkeypatch.setattr(pipeline, "stage_train_diffusion", lambda ctx, m, r=0: {"restart": r})
+        monkeypatch.setattr(pipeline, "stage_select", select)
+        train, sel = pipeline.train_and_select(Ctx(), "dp", lambda name, fn: names.append(name) or fn())
+        return names, incumbents, sel
+
+    names, inc, sel = run([7])
+    assert names == ["train_dp", "select_dp"] and inc == [None] and sel["selected_restart"] == 0
+    names, inc, sel = run([2, 9])
+    assert names == ["train_dp", "select_dp", "train_dp_r1", "select_dp_r1"] and inc == [None, 2]
+    assert sel["selected_restart"] == 1 and sel["best"] == 9
+    names, inc, sel = run([3, 1, 4])
+    assert len(names) == 6 and inc == [None, 3, 3] and sel["selected_restart"] == 2
+    names, inc, sel = run([4, 4, 2])
+    assert len(names) == 6 and inc == [None, 4, 4] and sel["selected_restart"] == 0
