@@ -57,9 +57,9 @@ DEFAULTS = {
         "trials": 10,           # nominal validation worlds per candidate (own key, never the evaluation
                                 # worlds); 0 keeps the final weights
         "candidates": 3,        # the last this many checkpoints (every train.ckpt_every steps) compete
-        "restarts": 1,          # trainings per method at most: another one (fresh init and minibatch
-                                # seeds, same data and split) while the best validation success
-        "accept": 0.3,          # fraction is below this; its policy replaces the earlier only if better
+        "restarts": 1,          # trainings per method at most (fresh init and minibatch seeds, same data
+                                # and split); a restart's policy replaces the earlier only if better
+        "accept": 0.5,          # validation success fraction that ends the restarts
     },
     "timing": {                 # A_i / Z_i classifiers and the curriculum (GIPD Sec. III-A)
         "steps": 600,

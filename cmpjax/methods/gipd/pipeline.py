@@ -578,7 +578,6 @@ def train_and_select(ctx: Context, method: str, step: Callable[[str, Callable[[]
       ``"restarts"``: the select results of every training, and ``"selected_restart"``.
     """
     sel_cfg = ctx.cfg["select"]
-    check_select(sel_cfg)
 
     def train(r):
         return stage_train_acp(ctx, r) if method == "acp" else stage_train_diffusion(ctx, method, r)
@@ -586,8 +585,8 @@ def train_and_select(ctx: Context, method: str, step: Callable[[str, Callable[[]
     train0 = step(f"train_{method}", lambda: train(0))
     sel = [step(f"select_{method}", lambda: stage_select(ctx, method))]
     n, restarts = int(sel_cfg["trials"]), int(sel_cfg["restarts"])
-    while len(sel) < restarts and max(r["best"] for r in sel) < float(sel_cfg["accept"]) * n:
-        r, best = len(sel), max(r["best"] for r in sel)
+    while len(sel) < restarts and (best := max(r["best"] for r in sel)) < float(sel_cfg["accept"]) * n:
+        r = len(sel)
         ctx.log(f"  [select {method}] best {best}/{n} < select.accept={sel_cfg['accept']}: training restart {r}")
         step(f"train_{restart_tag(method, r)}", lambda r=r: train(r))
         sel.append(step(f"select_{restart_tag(method, r)}", lambda r=r: stage_select(ctx, method, r, best)))
