@@ -11,6 +11,10 @@ Same-run baseline: a bare single-thread C ``mj_step`` loop on one MjData of the 
     python benchmarks/bench_sim.py --quick            # CPU, < 1 min
     python benchmarks/bench_sim.py                    # batches 1 .. 16384; adds mjx if JAX has a GPU
     python benchmarks/bench_sim.py --backends mujoco,mjx --batches 1,256,4096
+    python benchmarks/bench_sim.py --backends mujoco --parallel process --threads 16
+
+The ``mujoco`` backend runs once per ``--parallel`` kind: a thread pool (GIL-bound past a few
+threads) and worker processes (see ``cmpjax.sim.backends.mujoco``).
 """
 from __future__ import annotations
 
@@ -106,7 +110,9 @@ def main():
     ap.add_argument("--backends", default=None, help="comma list of mujoco,mjx (default: mujoco, + mjx on GPU)")
     ap.add_argument("--batches", default=None, help="comma list of batch sizes")
     ap.add_argument("--scenes", default=None, help="comma list of scenes (default: all)")
-    ap.add_argument("--threads", type=int, default=None, help="mujoco backend threads (default: all cores)")
+    ap.add_argument("--threads", type=int, default=None, help="mujoco backend workers (default: all cores)")
+    ap.add_argument("--parallel", default="thread,process",
+                    help="comma list of the mujoco backend's worker kinds: thread, process (default both)")
     ap.add_argument("--mujoco-ticks", type=int, default=None,
                     help="world control ticks per mujoco-backend measurement (default 400000, quick 2000); "
                          "the batch's ticks are cut to fit, never below one policy step")
@@ -131,8 +137,9 @@ def main():
     for name, task in scenes.items():
         base = baseline_steps_per_s(task, 1000 if args.quick else 5000)
         out["baseline"][name] = dict(what="bare single-thread C mj_step loop", steps_per_s=base)
-        for kind in backends:
-            kw = dict(n_threads=args.threads) if kind == "mujoco" else {}
+        runs = [(k, p) for k in backends for p in (args.parallel.split(",") if k == "mujoco" else [None])]
+        for kind, parallel in runs:
+            kw = dict(n_threads=args.threads, parallel=parallel) if kind == "mujoco" else {}
             be = make_backend(kind, task, **kw)
             for B in batches:
                 if kind == "mujoco" and B * loop_ticks > mujoco_ticks:
@@ -141,7 +148,8 @@ def main():
                     loop = loop_ticks
                 sps = physics_steps_per_s(be, task, B, max(2, min(phys_ticks, loop)))
                 tps, first, n_ticks = control_ticks_per_s(be, task, B, loop)
-                row = dict(scene=name, backend=kind, batch=B, physics_steps_per_s=sps,
+                row = dict(scene=name, backend=kind, parallel=parallel, workers=getattr(be, "n_threads", None),
+                           batch=B, physics_steps_per_s=sps,
                            control_ticks_per_s=tps, closed_loop_ticks=n_ticks, ratio_physics_vs_baseline=sps / base,
                            closed_loop_first_call_s=first, substeps=task.physics_substeps,
                            control_dt=task.control_dt)

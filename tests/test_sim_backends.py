@@ -87,3 +87,43 @@ def test_backend_parity_mujoco_vs_mjx(cpu_result):
     assert float(jnp.max(quaternion.distance(res.log.tcp_quat[:2], ref.log.tcp_quat[:2]))) < 5e-3
     np.testing.assert_allclose(res.log.contact_force[:2, -5:], ref.log.contact_force[:2, -5:], rtol=0.05, atol=0.2)
     np.testing.assert_allclose(res.log.wrench[:2, -5:, 2], ref.log.wrench[:2, -5:, 2], rtol=0.05, atol=0.2)
+
+
+def _flatten(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_worker_processes_match_threads_bit_for_bit(cpu_result):
+    """parallel="process" steps the same worlds in spawned processes over a shared buffer: the same
+    per-world masses, the same diverging world, the same floats as the thread pool."""
+    be = make_backend("mujoco", TASK, n_threads=2, parallel="process")
+    try:
+        res = _scripted(be)
+    finally:
+        be.close()
+    np.testing.assert_array_equal(res.failed, cpu_result.failed)
+    np.testing.assert_array_equal(res.reason, cpu_result.reason)
+    for a, b in zip(_flatten(res.log), _flatten(cpu_result.log)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_worker_processes_refuse_stale_worlds_and_report_a_dead_worker(tmp_path):
+    with pytest.raises(ValueError, match="parallel"):
+        make_backend("mujoco", TASK, n_threads=2, parallel="fork")
+    be = make_backend("mujoco", TASK, n_threads=2, parallel="process")
+    procs = list(be._procs._procs)
+    try:
+        phys = TASK.sample_physics(jax.random.PRNGKey(0), 3)
+        old = be.reset(phys)
+        new = be.reset(phys)
+        with pytest.raises(ValueError, match="earlier reset"):
+            be.step_control(old, np.zeros((3, 6)))
+        be.step_control(new, np.zeros((3, 6)))
+        assert float(be.observe(new).time[0]) > 0.0
+        procs[1].kill()
+        procs[1].join()
+        with pytest.raises(RuntimeError, match="worker process 1 .* died"):
+            be.step_control(new, np.zeros((3, 6)))
+    finally:
+        be.close()
+    assert not any(p.is_alive() for p in procs)

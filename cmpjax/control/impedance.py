@@ -17,12 +17,11 @@ torque ``bias - hold_damping * qd`` (zero if the state itself is non-finite), ne
 from __future__ import annotations
 
 import jax
-import jax.scipy.linalg
 import jax.numpy as jnp
 from flax import struct
 
 from cmpjax._checks import trailing
-from cmpjax.geometry import quaternion, spd
+from cmpjax.geometry import cholesky, quaternion, spd
 from cmpjax.sim.types import RobotState
 
 
@@ -134,17 +133,16 @@ def _clean(tree):
 def task_inertia(state: RobotState, jac_damping) -> jnp.ndarray:
     """(6, 6) task-space inertia ``Lambda = (J M^-1 J^T + lambda^2 I)^-1`` (damped, stays SPD)."""
     J = state.jac
-    MinvJt = jnp.linalg.solve(state.mass, J.T)
+    MinvJt = cholesky.spd_solve(state.mass, J.T)
     A = J @ MinvJt + jac_damping ** 2 * jnp.eye(6, dtype=J.dtype)
-    A = 0.5 * (A + A.T)
-    return jnp.linalg.inv(A)
+    return cholesky.spd_inv(0.5 * (A + A.T))
 
 
 def _block_damping(K, Lam, damping_ratio):
     """(3, 3) ``D = 2 zeta L sqrtm(L^-1 K L^-T) L^T`` with ``Lam = L L^T`` (double diagonalization)."""
-    L = jnp.linalg.cholesky(Lam)
-    Linv_K = jax.scipy.linalg.solve_triangular(L, K, lower=True)
-    A = jax.scipy.linalg.solve_triangular(L, Linv_K.T, lower=True)
+    L = cholesky.cholesky(Lam)
+    Linv_K = cholesky.solve_lower(L, K)
+    A = cholesky.solve_lower(L, Linv_K.T)
     A = 0.5 * (A + A.T)
     # Jitter keeps round-off from pushing a zero eigenvalue (K = 0 block) below 0 (sqrt -> NaN).
     eps = 10.0 * jnp.finfo(A.dtype).eps
@@ -193,7 +191,7 @@ def impedance_torque(params: ImpedanceParams, state: RobotState, ref: ImpedanceR
     F = K6 @ e + D6 @ edot + rf.wrench_ff
     tau_task = J.T @ F
     JJt = J @ J.T + params.jac_damping ** 2 * jnp.eye(6, dtype=J.dtype)
-    Nt = jnp.eye(n, dtype=J.dtype) - J.T @ jnp.linalg.solve(JJt, J)
+    Nt = jnp.eye(n, dtype=J.dtype) - J.T @ cholesky.spd_solve(JJt, J)
     tau_null = Nt @ (params.null_stiffness * (params.q_null - st.q) - params.null_damping * st.qd)
     tau = tau_task + tau_null + params.bias_comp * st.bias
     hold = jnp.where(valid_state, st.bias - params.hold_damping * st.qd, 0.0)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from cmpjax.geometry import cholesky
 from cmpjax.sim.types import RobotState
 
 
@@ -67,7 +68,7 @@ def wrench_from_torque(jac, tau_ext, jac_damping=1e-3) -> jnp.ndarray:
     Args: jac (6, n) world TCP Jacobian; tau_ext (n,) external joint torques; jac_damping lambda.
     """
     JJt = jac @ jac.T + jac_damping ** 2 * jnp.eye(6, dtype=jac.dtype)
-    return jnp.linalg.solve(JJt, jac @ tau_ext)
+    return cholesky.spd_solve(JJt, jac @ tau_ext)
 
 
 def estimate_wrench(params: SensingParams, state: RobotState, key: jax.Array, filt_state: SensingState):

@@ -13,6 +13,7 @@ world batch on the mesh (``NamedSharding`` on the world axis): the same jitted r
 """
 from __future__ import annotations
 
+import copy
 import functools
 
 import jax
@@ -68,6 +69,12 @@ class MjxBackend:
         self.mesh = mesh
         self.mx = mjx.put_model(self.model, device=self.device)
         self._elliptic = bool(self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)
+        if self._elliptic and mjx.make_data(self.mx)._impl.ncon == 0:
+            # No contact can ever form, so the cone type changes nothing; MJX 3.17's elliptic
+            # solver fails to trace without contacts on JAX >= 0.10 (it indexes with an empty list).
+            pyramidal = copy.deepcopy(self.model)
+            pyramidal.opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+            self.mx = mjx.put_model(pyramidal, device=self.device)
         jit = functools.partial(jax.jit, compiler_options=compiler_options)
         self.reset = jit(self._reset)
         self.step_control = jit(self._step_control)

@@ -1,17 +1,25 @@
-"""The ``mujoco`` backend: a batch of C-engine worlds stepped on CPU threads.
+"""The ``mujoco`` backend: a batch of C-engine worlds stepped on CPU threads or worker processes.
 
 Memory: an ``MjData`` of a small scene holds a ~14 MB arena, so worlds are NOT one MjData each.
-The batch lives in numpy arrays (state + raw observation buffers, leading axis B) and each of
-``n_threads`` threads owns one ``(MjModel, MjData)`` pair into which it swaps a world's state
-(``time, qpos, qvel, act, qacc_warmstart``, plus its per-world model fields), steps it
-``substeps`` times, runs ``mj_forward`` at the new state and copies the raw observation out.
-This is bit-for-bit the same as keeping one MjData per world (the warm start is carried).
+The batch lives in one buffer of ``(B, ...)`` arrays (state, raw observation, commands, health;
+see ``mujoco_worlds``) and each of ``n_threads`` workers owns one ``(MjModel, MjData)`` pair into
+which it swaps a world's state (``time, qpos, qvel, act, qacc_warmstart``, plus its per-world
+model fields), steps it ``substeps`` times, runs ``mj_forward`` at the new state and copies the raw
+observation out. This is bit-for-bit the same as keeping one MjData per world.
+
+Parallelism (``parallel=``):
+  ``"thread"``: a thread pool in this process. Simple, but the per-world loop is Python and holds
+      the GIL between MuJoCo calls, so it stops scaling at a few threads.
+  ``"process"``: ``n_threads`` spawned worker processes, each stepping a fixed slice of the batch
+      in a memory-mapped buffer shared with this process (no copies; one pipe message per worker
+      per tick). Scales with cores; costs ~2 s to start the workers. Only the worlds of the latest
+      ``reset`` can be stepped.
 
 Health: a world whose step made MuJoCo reset it (bad qpos/qvel/qacc: non-finite or > 1e10),
 whose velocity exceeds ``max_qvel`` or whose command is non-finite is marked failed with a reason
 and frozen (state and observation keep their last good values); the others go on.
 
-Per-world model fields (``PhysicsParams.model``) are written as-is into the thread's model before
+Per-world model fields (``PhysicsParams.model``) are written as-is into the worker's model before
 the world's step; derived constants (``body_invweight0``, ``body_subtreemass``...) are not
 recomputed -- exactly as the ``mjx`` backend does, so both agree.
 """
@@ -21,31 +29,52 @@ import concurrent.futures
 import copy
 import dataclasses
 import functools
+import multiprocessing
 import os
+import pickle
+import shutil
+import tempfile
+import weakref
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from cmpjax.sim.backends.common import Scene, build_obs, normal_force_rows
-from cmpjax.sim.types import (REASON_DIVERGED, REASON_NAN, PhysicsParams, SimObs, WorldStatus)
+from cmpjax.sim.backends import mujoco_worlds as mw
+from cmpjax.sim.backends.common import Scene, build_obs
+from cmpjax.sim.types import REASON_NAN, PhysicsParams, SimObs, WorldStatus
 
-
-_FRC = ("qfrc_bias", "qfrc_gravcomp", "qfrc_smooth", "qfrc_constraint", "qfrc_passive", "qfrc_actuator")
+PARALLEL = ("thread", "process")
 
 
 @dataclasses.dataclass(eq=False)
 class CPUWorlds:
-    """Mutable batch of B C-engine worlds (numpy). ``step_control`` updates it in place."""
+    """Mutable batch of B C-engine worlds (numpy views into one buffer). ``step_control`` updates
+    it in place."""
 
-    state: dict          # time (B,), qpos (B, nq), qvel (B, nv), act (B, na), qacc_warmstart (B, nv)
-    raw: dict            # raw observation buffers (see backends.common): views into ``flat``
-    flat: np.ndarray     # (B, F) every raw buffer side by side, sent to the device in one transfer
+    views: dict          # mujoco_worlds.buffer_views: flat, act, qacc_warmstart, ctrl, qfrc, failed, reason, varying/*
+    raw: dict            # raw observation buffers: views into ``views["flat"]``
     layout: tuple        # ((name, column offset, shape), ...) of the raw buffers in ``flat``
-    failed: np.ndarray   # (B,) bool
-    reason: np.ndarray   # (B,) int32
-    varying: dict        # per-world model fields that differ between worlds, (B, ...)
+    generation: int      # which reset of its backend made it
+
+    @property
+    def flat(self) -> np.ndarray:
+        return self.views["flat"]
+
+    @property
+    def failed(self) -> np.ndarray:
+        return self.views["failed"]
+
+    @property
+    def reason(self) -> np.ndarray:
+        return self.views["reason"]
+
+    @property
+    def state(self) -> dict:
+        """time (B,), qpos (B, nq), qvel (B, nv), act (B, na), qacc_warmstart (B, nv)."""
+        r, v = self.raw, self.views
+        return dict(time=r["time"], qpos=r["qpos"], qvel=r["qvel"], act=v["act"], qacc_warmstart=v["qacc_warmstart"])
 
     @property
     def n_worlds(self) -> int:
@@ -57,29 +86,42 @@ class MujocoBackend:
 
     Args:
       scene: backends.common.Scene.
-      n_threads: worker threads (default: CPU count).
+      n_threads: workers, threads or processes (default: CPU count).
       max_qvel: divergence bound on ``|qvel|`` [m/s, rad/s].
+      parallel: ``"thread"`` (default) or ``"process"``.
     """
 
     name = "mujoco"
     is_jax = False
 
-    def __init__(self, scene: Scene, n_threads: int | None = None, max_qvel: float = 1e3):
+    def __init__(self, scene: Scene, n_threads: int | None = None, max_qvel: float = 1e3,
+                 parallel: str = "thread"):
+        if parallel not in PARALLEL:
+            raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
         self.scene = scene
         self.model = scene.model
         self.index = scene.index
         self.substeps = scene.substeps
         self.max_qvel = float(max_qvel)
         self.n_threads = max(1, int(n_threads or os.cpu_count() or 1))
-        self._md = [self._new_pair() for _ in range(self.n_threads)]
-        self._pool = concurrent.futures.ThreadPoolExecutor(self.n_threads) if self.n_threads > 1 else None
-        self._elliptic = self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+        self.parallel = parallel if self.n_threads > 1 else "thread"
+        idx = self.index
+        self._loop = mw.LoopIndex(tcp_site=int(idx.tcp_site), body_ids=idx.body_ids, body_root=idx.body_root,
+                                  pair_weight=idx.pair_weight,
+                                  elliptic=self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC,
+                                  max_qvel=self.max_qvel)
+        self._shapes = mw.raw_shapes(self.model, len(idx.body_ids), idx.npair)
         self._touched: tuple = ()      # model fields overridden at the last reset (restored next)
+        self._generation = 0
+        self._pool = self._md = self._procs = None
+        if self.parallel == "process":
+            self._procs = _WorkerProcesses(self.model, self._loop, self.n_threads)
+        else:
+            models = [copy.deepcopy(self.model) for _ in range(self.n_threads)]
+            self._md = [(mm, mujoco.MjData(mm)) for mm in models]
+            if self.n_threads > 1:
+                self._pool = concurrent.futures.ThreadPoolExecutor(self.n_threads)
         self._build_obs = jax.jit(functools.partial(_unpack_obs, idx=self.index), static_argnums=1)
-
-    def _new_pair(self):
-        m = copy.deepcopy(self.model)
-        return m, mujoco.MjData(m)
 
     # -------------------------------------------------------------------------------------------
     def reset(self, physics: PhysicsParams) -> CPUWorlds:
@@ -91,11 +133,7 @@ class MujocoBackend:
             raise ValueError(f"physics.qpos0/qvel0 must be (B, {m.nq}) / (B, {m.nv}), got "
                              f"{qpos0.shape} / {qvel0.shape}")
         B = qpos0.shape[0]
-        varying = {}
-        for mm, _ in self._md:        # restore nominal values, then apply uniform overrides
-            for name in self._touched:
-                getattr(mm, name)[...] = getattr(m, name)
-        touched = []
+        uniform, varying = {}, {}
         for name, val in physics.model.items():
             if not hasattr(m, name):
                 raise ValueError(f"physics.model field {name!r} is not an MjModel field")
@@ -103,27 +141,29 @@ class MujocoBackend:
             shape = np.shape(getattr(m, name))
             if val.shape != (B,) + shape:
                 raise ValueError(f"physics.model[{name!r}] must have shape {(B,) + shape}, got {val.shape}")
-            touched.append(name)
             if np.all(val == val[:1]):
-                for mm, _ in self._md:
-                    getattr(mm, name)[...] = val[0]
+                uniform[name] = val[0]
             else:
                 varying[name] = val
-        self._touched = tuple(touched)
-        nv, nbt = m.nv, len(self.index.body_ids)
-        flat, raw, layout = _packed(B, dict(time=(), qpos=(m.nq,), qvel=(nv,), jac=(6, nv), M=(nv, nv),
-                                    frc=(len(_FRC), nv), tcp_pos=(3,), tcp_mat=(9,), xpos=(nbt, 3),
-                                    xquat=(nbt, 4), cvel=(nbt, 6), com_root=(nbt, 3),
-                                    contact_force=(self.index.npair,)))
-        raw["qpos"][...], raw["qvel"][...] = qpos0, qvel0
-        state = dict(time=raw["time"], qpos=raw["qpos"], qvel=raw["qvel"], act=np.zeros((B, m.na)),
-                     qacc_warmstart=np.zeros((B, nv)))
-        worlds = CPUWorlds(state=state, raw=raw, flat=flat, layout=layout, failed=np.zeros(B, bool),
-                           reason=np.zeros(B, np.int32), varying=varying)
+        restore, self._touched = self._touched, tuple(physics.model)
+        layout, width = mw.raw_layout(self._shapes)
+        spec = mw.buffer_spec(m, width, varying)
+        self._generation += 1
+        if self._procs is not None:
+            views = self._procs.attach(B, spec, layout, restore, uniform)
+        else:
+            for mm, _ in self._md:
+                mw.set_model_fields(mm, m, restore, uniform)
+            views = mw.buffer_views(np.zeros(mw.buffer_bytes(B, spec), np.uint8), B, spec)
+        for name, val in varying.items():
+            views["varying/" + name][...] = val
+        worlds = CPUWorlds(views=views, raw=mw.raw_views(views["flat"], layout), layout=layout,
+                           generation=self._generation)
+        worlds.raw["qpos"][...], worlds.raw["qvel"][...] = qpos0, qvel0
         bad = ~(np.all(np.isfinite(qpos0), 1) & np.all(np.isfinite(qvel0), 1))
         worlds.failed[bad] = True
         worlds.reason[bad] = REASON_NAN
-        self._run(worlds, None, None, nsteps=0)
+        self._run(worlds, nsteps=0)
         return worlds
 
     def step_control(self, worlds: CPUWorlds, ctrl, joint_torque=None) -> CPUWorlds:
@@ -133,25 +173,24 @@ class MujocoBackend:
           ctrl: (B, n_robot) robot actuator commands (torques/forces), held over the substeps.
           joint_torque: optional (B, njoint_tracked) torques on the tracked joints (``qfrc_applied``).
         """
-        B = worlds.n_worlds
-        m = self.model
-        ctrl = np.asarray(ctrl, np.float64)
-        full = np.zeros((B, m.nu))
-        full[:, self.index.arm_act] = ctrl
-        qfrc = np.zeros((B, m.nv))
+        full, qfrc = worlds.views["ctrl"], worlds.views["qfrc"]
+        full[:, self.index.arm_act] = np.asarray(ctrl, np.float64)
         if joint_torque is not None:
             qfrc[:, self.index.joint_dadr] = np.asarray(joint_torque, np.float64)
+        else:
+            qfrc[...] = 0.0
         bad = ~(np.all(np.isfinite(full), 1) & np.all(np.isfinite(qfrc), 1)) & ~worlds.failed
         worlds.failed[bad] = True
         worlds.reason[bad] = REASON_NAN
-        self._run(worlds, full, qfrc, nsteps=self.substeps)
+        self._run(worlds, nsteps=self.substeps)
         return worlds
 
     def observe(self, worlds: CPUWorlds) -> SimObs:
-        """Batched SimObs (B, ...) as JAX arrays (float32 unless x64): the packed raw buffer goes to
-        the device as ONE array (one transfer per tick instead of one per field) and is unpacked
-        by static slices inside the jitted ``build_obs``."""
-        return self._build_obs(jax.device_put(worlds.flat), worlds.layout)
+        """Batched SimObs (B, ...) as JAX arrays (float32 unless x64): a copy of the packed raw
+        buffer goes to the device as ONE array (one transfer per tick instead of one per field; a
+        copy, because on CPU JAX may alias host memory that the next step overwrites) and is
+        unpacked by static slices inside the jitted ``build_obs``."""
+        return self._build_obs(jax.device_put(np.array(worlds.flat)), worlds.layout)
 
     def status(self, worlds: CPUWorlds) -> WorldStatus:
         return WorldStatus(failed=jnp.asarray(worlds.failed), reason=jnp.asarray(worlds.reason))
@@ -160,110 +199,109 @@ class MujocoBackend:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+        if self._procs is not None:
+            self._procs.close()
+            self._procs = None
 
     # -------------------------------------------------------------------------------------------
-    def _run(self, worlds: CPUWorlds, ctrl, qfrc, nsteps: int):
-        B = worlds.n_worlds
-        T = self.n_threads
-        bounds = np.linspace(0, B, T + 1).astype(int)
-        jobs = [(t, bounds[t], bounds[t + 1]) for t in range(T) if bounds[t + 1] > bounds[t]]
+    def _run(self, worlds: CPUWorlds, nsteps: int):
+        if self._procs is not None:
+            if worlds.generation != self._generation:
+                raise ValueError("these worlds come from an earlier reset: a parallel='process' mujoco "
+                                 "backend steps only the worlds of its latest reset")
+            self._procs.step(nsteps)
+            return
+        bounds = _bounds(worlds.n_worlds, self.n_threads)
+        jobs = [(t, lo, hi) for t, (lo, hi) in enumerate(bounds) if hi > lo]
+        run = lambda job: mw.step_worlds(*self._md[job[0]], worlds.views, worlds.raw, job[1], job[2],
+                                         nsteps, self._loop)
         if self._pool is None or len(jobs) == 1:
             for job in jobs:
-                self._run_chunk(worlds, ctrl, qfrc, nsteps, *job)
+                run(job)
         else:
-            list(self._pool.map(lambda j: self._run_chunk(worlds, ctrl, qfrc, nsteps, *j), jobs))
-
-    def _run_chunk(self, worlds: CPUWorlds, ctrl, qfrc, nsteps, t, lo, hi):
-        m, d = self._md[t]
-        idx = self.index
-        st, raw = worlds.state, worlds.raw
-        s_time, s_qpos, s_qvel, s_act, s_warm = st["time"], st["qpos"], st["qvel"], st["act"], st["qacc_warmstart"]
-        jac, M, frc = raw["jac"], raw["M"], raw["frc"]
-        tcp_pos, tcp_mat = raw["tcp_pos"], raw["tcp_mat"]
-        site = idx.tcp_site
-        bids, roots = idx.body_ids, idx.body_root
-        track = len(bids) > 0
-        npair = idx.npair
-        varying = list(worlds.varying.items())
-        failed, reason = worlds.failed, worlds.reason
-        dt = m.opt.timestep
-        has_act = m.na > 0
-        max_qvel = self.max_qvel
-        for i in range(lo, hi):
-            if failed[i]:
-                continue
-            for name, val in varying:
-                getattr(m, name)[...] = val[i]
-            d.time = s_time[i]
-            d.qpos[:] = s_qpos[i]
-            d.qvel[:] = s_qvel[i]
-            d.qacc_warmstart[:] = s_warm[i]
-            if has_act:
-                d.act[:] = s_act[i]
-            if nsteps:
-                d.ctrl[:] = ctrl[i]
-                d.qfrc_applied[:] = qfrc[i]
-                for _ in range(nsteps):
-                    mujoco.mj_step(m, d)
-            else:
-                d.ctrl[:] = 0.0
-                d.qfrc_applied[:] = 0.0
-            mujoco.mj_forward(m, d)
-            vmax = np.abs(d.qvel).max() if m.nv else 0.0
-            if abs(d.time - (s_time[i] + nsteps * dt)) > 0.5 * dt or not np.isfinite(d.qpos).all():
-                failed[i], reason[i] = True, REASON_NAN
-                continue
-            if not vmax < max_qvel:
-                failed[i], reason[i] = True, REASON_NAN if not np.isfinite(vmax) else REASON_DIVERGED
-                continue
-            s_time[i] = d.time
-            s_qpos[i] = d.qpos
-            s_qvel[i] = d.qvel
-            s_warm[i] = d.qacc_warmstart
-            if has_act:
-                s_act[i] = d.act
-            mujoco.mj_jacSite(m, d, jac[i, :3], jac[i, 3:], site)
-            mujoco.mj_fullM(m, d, M[i])
-            frc[i] = (d.qfrc_bias, d.qfrc_gravcomp, d.qfrc_smooth, d.qfrc_constraint, d.qfrc_passive,
-                      d.qfrc_actuator)
-            tcp_pos[i] = d.site_xpos[site]
-            tcp_mat[i] = d.site_xmat[site]
-            if track:
-                raw["xpos"][i] = d.xpos[bids]
-                raw["xquat"][i] = d.xquat[bids]
-                raw["cvel"][i] = d.cvel[bids]
-                raw["com_root"][i] = d.subtree_com[roots]
-            if npair:
-                raw["contact_force"][i] = self._pair_forces(m, d)
-
-    def _pair_forces(self, m, d) -> np.ndarray:
-        idx = self.index
-        n = d.ncon
-        if n == 0:
-            return 0.0
-        c = d.contact
-        adr = c.efc_address
-        keep = (adr >= 0) & (c.exclude == 0)
-        if not keep.any():
-            return 0.0
-        adr, dim, geom = adr[keep], c.dim[keep], c.geom[keep]
-        rows = normal_force_rows(self._elliptic, dim)
-        if np.all(rows == 1):
-            fn = d.efc_force[adr]
-        else:
-            fn = np.array([d.efc_force[a:a + r].sum() for a, r in zip(adr, rows)])
-        w = idx.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
-        return fn @ w
+            list(self._pool.map(run, jobs))
 
 
-def _packed(B: int, shapes: dict) -> tuple[np.ndarray, dict, tuple]:
-    """One zeroed float64 ``(B, F)`` buffer, a ``(B, *shape)`` view into it per name, and the
-    static layout ``((name, column offset, shape), ...)``."""
-    sizes = [int(np.prod(sh, dtype=int)) for sh in shapes.values()]
-    flat = np.zeros((B, sum(sizes)))
-    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-    views = {k: flat[:, o:o + n].reshape((B,) + sh) for (k, sh), o, n in zip(shapes.items(), offsets, sizes)}
-    return flat, views, tuple((k, int(o), tuple(sh)) for (k, sh), o in zip(shapes.items(), offsets))
+def _bounds(B: int, n: int) -> list:
+    """``n`` contiguous ``(lo, hi)`` slices of ``range(B)``, as even as possible."""
+    b = np.linspace(0, B, n + 1).astype(int)
+    return [(int(b[t]), int(b[t + 1])) for t in range(n)]
+
+
+class _WorkerProcesses:
+    """``n`` spawned processes running ``mujoco_worlds.worker_main``; each batch buffer is a file
+    (in /dev/shm when it has room) that the workers map and this process unlinks once they have."""
+
+    def __init__(self, model: mujoco.MjModel, loop: mw.LoopIndex, n: int):
+        ctx = multiprocessing.get_context("spawn")
+        blob = pickle.dumps(model)
+        self._conns, self._procs = [], []
+        for _ in range(n):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=mw.worker_main, args=(child, blob, loop), daemon=True)
+            p.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(p)
+        self._finalizer = weakref.finalize(self, _stop_workers, self._conns, self._procs)
+
+    def attach(self, B: int, spec: tuple, layout: tuple, restore: tuple, uniform: dict) -> dict:
+        size = mw.buffer_bytes(B, spec)
+        shm = "/dev/shm"
+        folder = shm if os.path.isdir(shm) and shutil.disk_usage(shm).free > 4 * size else None
+        fd, path = tempfile.mkstemp(prefix="cmpjax_worlds_", dir=folder)
+        try:
+            os.ftruncate(fd, size)
+            buf = np.memmap(path, dtype=np.uint8, mode="r+", shape=(size,))
+            views = mw.buffer_views(buf, B, spec)
+            self._call([("attach", path, B, spec, layout, lo, hi, restore, uniform)
+                        for lo, hi in _bounds(B, len(self._conns))])
+        finally:
+            os.close(fd)
+            os.unlink(path)        # the mappings stay valid; nothing is left on disk
+        return views
+
+    def step(self, nsteps: int):
+        self._call([("step", nsteps)] * len(self._conns))
+
+    def _call(self, msgs: list):
+        for k, (conn, msg) in enumerate(zip(self._conns, msgs)):
+            try:
+                conn.send(msg)
+            except (BrokenPipeError, OSError) as e:
+                raise RuntimeError(self._dead(k)) from e
+        errors = []
+        for k, conn in enumerate(self._conns):
+            try:
+                reply = conn.recv()
+            except (EOFError, OSError) as e:
+                raise RuntimeError(self._dead(k)) from e
+            if reply[0] != "ok":
+                errors.append(f"mujoco worker process {k}:\n{reply[1]}")
+        if errors:
+            raise RuntimeError("\n".join(errors))
+
+    def _dead(self, k: int) -> str:
+        p = self._procs[k]
+        p.join(timeout=1.0)
+        return f"mujoco worker process {k} (pid {p.pid}) died, exit code {p.exitcode}"
+
+    def close(self):
+        self._finalizer()
+
+
+def _stop_workers(conns, procs):
+    for conn in conns:
+        try:
+            conn.send(("close",))
+        except (BrokenPipeError, OSError):
+            pass
+    for p in procs:
+        p.join(timeout=5.0)
+        if p.is_alive():
+            p.terminate()
+    for conn in conns:
+        conn.close()
 
 
 def _unpack_obs(flat, layout, idx) -> SimObs:
@@ -274,5 +312,5 @@ def _unpack_obs(flat, layout, idx) -> SimObs:
         n = int(np.prod(shape, dtype=int))
         raw[name] = flat[:, off:off + n].reshape((B,) + tuple(shape))
     frc = raw.pop("frc")
-    raw.update({name: frc[:, k] for k, name in enumerate(_FRC)})
+    raw.update({name: frc[:, k] for k, name in enumerate(mw.FRC)})
     return jax.vmap(functools.partial(build_obs, idx=idx))(raw)

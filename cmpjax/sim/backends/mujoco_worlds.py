@@ -1,0 +1,222 @@
+"""The ``mujoco`` backend's batch buffers and its per-world step loop (numpy + C MuJoCo only).
+
+A batch of B worlds lives in ONE byte buffer (private memory for the thread pool, a memory-mapped
+file for the worker processes), cut into typed ``(B, ...)`` views by ``buffer_views``:
+
+  flat (B, F) float64   every raw observation buffer side by side (see ``backends.common``), sent
+                        to JAX as one array; ``raw_views`` cuts it into time, qpos, qvel, jac, M,
+                        frc, tcp_pos, tcp_mat, xpos, xquat, cvel, com_root, contact_force
+  act (B, na), qacc_warmstart (B, nv)   the rest of each world's state
+  ctrl (B, nu), qfrc (B, nv)            this tick's commands
+  failed (B,) bool, reason (B,) int32   health
+  varying/<field> (B, ...)              per-world model fields that differ between worlds
+
+``step_worlds`` swaps world i's state into one ``(MjModel, MjData)`` pair, steps it, runs
+``mj_forward`` at the new state and copies the raw observation out: bit-for-bit what one MjData
+per world gives (the warm start is carried). ``worker_main`` is the loop of one worker process.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import pickle
+import traceback
+
+import mujoco
+import numpy as np
+
+from cmpjax.sim.backends.common import normal_force_rows
+from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN
+
+FRC = ("qfrc_bias", "qfrc_gravcomp", "qfrc_smooth", "qfrc_constraint", "qfrc_passive", "qfrc_actuator")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LoopIndex:
+    """Static scene facts the step loop needs (picklable, sent once to each worker process)."""
+
+    tcp_site: int
+    body_ids: np.ndarray      # (nbt,) tracked bodies
+    body_root: np.ndarray     # (nbt,) their root bodies
+    pair_weight: np.ndarray   # (ngeom * ngeom, npair)
+    elliptic: bool            # elliptic friction cones (one normal-force efc row per contact)
+    max_qvel: float           # divergence bound on |qvel| [m/s, rad/s]
+
+
+def raw_shapes(model: mujoco.MjModel, nbt: int, npair: int) -> dict:
+    """Per-world shapes of the raw observation buffers, in their order in ``flat``."""
+    nv = model.nv
+    return dict(time=(), qpos=(model.nq,), qvel=(nv,), jac=(6, nv), M=(nv, nv), frc=(len(FRC), nv),
+                tcp_pos=(3,), tcp_mat=(9,), xpos=(nbt, 3), xquat=(nbt, 4), cvel=(nbt, 6),
+                com_root=(nbt, 3), contact_force=(npair,))
+
+
+def raw_layout(shapes: dict) -> tuple:
+    """Static ``((name, column offset, shape), ...)`` of the raw buffers in ``flat`` and its width F."""
+    layout, off = [], 0
+    for name, sh in shapes.items():
+        layout.append((name, off, tuple(sh)))
+        off += int(np.prod(sh, dtype=int))
+    return tuple(layout), off
+
+
+def buffer_spec(model: mujoco.MjModel, width: int, varying: dict) -> tuple:
+    """``((name, dtype, per-world shape), ...)`` of one batch buffer (module docstring)."""
+    spec = [("flat", "float64", (width,)), ("act", "float64", (model.na,)),
+            ("qacc_warmstart", "float64", (model.nv,)), ("ctrl", "float64", (model.nu,)),
+            ("qfrc", "float64", (model.nv,)), ("failed", "bool", ()), ("reason", "int32", ())]
+    spec += [("varying/" + k, "float64", tuple(np.shape(v)[1:])) for k, v in varying.items()]
+    return tuple(spec)
+
+
+def buffer_bytes(B: int, spec: tuple) -> int:
+    return sum(_aligned(B * int(np.prod(sh, dtype=int)) * np.dtype(dt).itemsize) for _, dt, sh in spec)
+
+
+def buffer_views(buf, B: int, spec: tuple) -> dict:
+    """Typed ``(B, *shape)`` views into the byte buffer ``buf`` (numpy array or mmap)."""
+    views, off = {}, 0
+    for name, dt, sh in spec:
+        n = B * int(np.prod(sh, dtype=int))
+        views[name] = np.ndarray((B,) + tuple(sh), dtype=dt, buffer=buf, offset=off)
+        off += _aligned(n * np.dtype(dt).itemsize)
+    return views
+
+
+def raw_views(flat: np.ndarray, layout: tuple) -> dict:
+    """``(B, *shape)`` views into ``flat`` per raw buffer name."""
+    B = flat.shape[0]
+    return {k: flat[:, o:o + int(np.prod(sh, dtype=int))].reshape((B,) + sh) for k, o, sh in layout}
+
+
+def _aligned(n: int) -> int:
+    return -(-n // 64) * 64
+
+
+def set_model_fields(model: mujoco.MjModel, nominal: mujoco.MjModel, restore, uniform: dict):
+    """Put ``restore`` fields back to ``nominal``'s values, then write the ``uniform`` overrides."""
+    for name in restore:
+        getattr(model, name)[...] = getattr(nominal, name)
+    for name, val in uniform.items():
+        getattr(model, name)[...] = val
+
+
+def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo: int, hi: int,
+                nsteps: int, li: LoopIndex):
+    """Advance live worlds ``lo .. hi-1`` by ``nsteps`` physics steps (0: just compute the
+    observation at the stored state) under their ``ctrl``/``qfrc``, in place.
+
+    A world whose step made MuJoCo reset it (time did not advance, or non-finite qpos), whose
+    ``|qvel|`` exceeds ``li.max_qvel`` is marked failed with a reason and keeps its last good
+    state and observation."""
+    s_time, s_qpos, s_qvel = raw["time"], raw["qpos"], raw["qvel"]
+    s_act, s_warm, ctrl, qfrc = views["act"], views["qacc_warmstart"], views["ctrl"], views["qfrc"]
+    failed, reason = views["failed"], views["reason"]
+    varying = [(k[len("varying/"):], v) for k, v in views.items() if k.startswith("varying/")]
+    jac, M, frc, tcp_pos, tcp_mat = raw["jac"], raw["M"], raw["frc"], raw["tcp_pos"], raw["tcp_mat"]
+    site, bids, roots = li.tcp_site, li.body_ids, li.body_root
+    track = len(bids) > 0
+    npair = li.pair_weight.shape[1]
+    dt = m.opt.timestep
+    has_act = m.na > 0
+    for i in range(lo, hi):
+        if failed[i]:
+            continue
+        for name, val in varying:
+            getattr(m, name)[...] = val[i]
+        d.time = s_time[i]
+        d.qpos[:] = s_qpos[i]
+        d.qvel[:] = s_qvel[i]
+        d.qacc_warmstart[:] = s_warm[i]
+        if has_act:
+            d.act[:] = s_act[i]
+        if nsteps:
+            d.ctrl[:] = ctrl[i]
+            d.qfrc_applied[:] = qfrc[i]
+            for _ in range(nsteps):
+                mujoco.mj_step(m, d)
+        else:
+            d.ctrl[:] = 0.0
+            d.qfrc_applied[:] = 0.0
+        mujoco.mj_forward(m, d)
+        vmax = np.abs(d.qvel).max() if m.nv else 0.0
+        if abs(d.time - (s_time[i] + nsteps * dt)) > 0.5 * dt or not np.isfinite(d.qpos).all():
+            failed[i], reason[i] = True, REASON_NAN
+            continue
+        if not vmax < li.max_qvel:
+            failed[i], reason[i] = True, REASON_NAN if not np.isfinite(vmax) else REASON_DIVERGED
+            continue
+        s_time[i] = d.time
+        s_qpos[i] = d.qpos
+        s_qvel[i] = d.qvel
+        s_warm[i] = d.qacc_warmstart
+        if has_act:
+            s_act[i] = d.act
+        mujoco.mj_jacSite(m, d, jac[i, :3], jac[i, 3:], site)
+        mujoco.mj_fullM(m, d, M[i])
+        frc[i] = (d.qfrc_bias, d.qfrc_gravcomp, d.qfrc_smooth, d.qfrc_constraint, d.qfrc_passive,
+                  d.qfrc_actuator)
+        tcp_pos[i] = d.site_xpos[site]
+        tcp_mat[i] = d.site_xmat[site]
+        if track:
+            raw["xpos"][i] = d.xpos[bids]
+            raw["xquat"][i] = d.xquat[bids]
+            raw["cvel"][i] = d.cvel[bids]
+            raw["com_root"][i] = d.subtree_com[roots]
+        if npair:
+            raw["contact_force"][i] = pair_forces(m, d, li)
+
+
+def pair_forces(m: mujoco.MjModel, d: mujoco.MjData, li: LoopIndex):
+    """(npair,) summed contact normal force [N] per tracked geom pair (0.0 without contacts)."""
+    if d.ncon == 0:
+        return 0.0
+    c = d.contact
+    adr = c.efc_address
+    keep = (adr >= 0) & (c.exclude == 0)
+    if not keep.any():
+        return 0.0
+    adr, dim, geom = adr[keep], c.dim[keep], c.geom[keep]
+    rows = normal_force_rows(li.elliptic, dim)
+    if np.all(rows == 1):
+        fn = d.efc_force[adr]
+    else:
+        fn = np.array([d.efc_force[a:a + r].sum() for a, r in zip(adr, rows)])
+    return fn @ li.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
+
+
+def worker_main(conn, model_bytes: bytes, li: LoopIndex):
+    """One worker process: owns an ``(MjModel, MjData)`` pair and steps its slice of the batch.
+
+    Messages (tuples) on ``conn``, each answered with ``("ok",)`` or ``("error", traceback)``:
+      ``("attach", path, B, spec, layout, lo, hi, restore, uniform)``: map the batch buffer file,
+          own worlds ``lo .. hi-1``, reset model fields ``restore`` and apply ``uniform``;
+      ``("step", nsteps)``: ``step_worlds`` on its slice;  ``("close",)``: exit (no answer).
+    """
+    m = pickle.loads(model_bytes)
+    nominal = copy.deepcopy(m)
+    d = mujoco.MjData(m)
+    views = raw = None
+    lo = hi = 0
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:           # the parent went away
+            return
+        if msg[0] == "close":
+            return
+        try:
+            if msg[0] == "attach":
+                _, path, B, spec, layout, lo, hi, restore, uniform = msg
+                views = raw = None
+                buf = np.memmap(path, dtype=np.uint8, mode="r+", shape=(buffer_bytes(B, spec),))
+                views = buffer_views(buf, B, spec)
+                raw = raw_views(views["flat"], layout)
+                set_model_fields(m, nominal, restore, uniform)
+            elif msg[0] == "step":
+                step_worlds(m, d, views, raw, lo, hi, msg[1], li)
+            else:
+                raise ValueError(f"unknown message {msg[0]!r}")
+            conn.send(("ok",))
+        except Exception:  # noqa: BLE001 -- reported to the parent, which raises it
+            conn.send(("error", traceback.format_exc()))
