@@ -12,7 +12,9 @@ DEFAULTS = {
     "split_seed": None,         # validation split of the policy trainings alone; None = train_seed
                                 # (fix it to vary only init and minibatches across train seeds)
     "backend": "auto",          # mujoco | mjx | auto (mjx when JAX sees a GPU)
-    "n_threads": 2,             # C-engine worker threads (mujoco backend)
+    "n_threads": 2,             # C-engine workers (mujoco backend)
+    "parallel": "process",      # mujoco backend workers: process (scales with cores; ~2 s to start)
+                                # or thread (GIL-bound); the same results bit for bit
     "episode_s": None,          # episode length [s]; None = the task's own (smoke tests shorten it)
     "demos": {
         "n": 16,                # scripted expert demonstrations (kinesthetic stand-in)

@@ -56,7 +56,7 @@ CHALLENGING = {"boxflip": "heavy", "mcb": "low_friction", "lego": "diagonal"}
 # data stage reads: TRAINING_KEYS (prefixes), except policy.obs_history (the classifiers' history).
 DATA_STAGES = ("demos", "labels", "curriculum", "timing")
 DATA_FILES = ("demos.npz", "labels.npz", "replay.npz", "curriculum_*.npz", "timing_models.npz")
-TRAINING_KEYS = ("train_seed", "split_seed", "n_threads", "train.", "select.", "eval.", "acp.", "dp.", "policy.")
+TRAINING_KEYS = ("train_seed", "split_seed", "n_threads", "parallel", "train.", "select.", "eval.", "acp.", "dp.", "policy.")
 
 
 class Context:
@@ -100,7 +100,8 @@ class Context:
 
     def backend(self, condition: str):
         if condition not in self._backends:
-            kw = {"n_threads": int(self.cfg["n_threads"])} if self.backend_kind == "mujoco" else {"mesh": self.mesh}
+            kw = ({"n_threads": int(self.cfg["n_threads"]), "parallel": self.cfg["parallel"]}
+                  if self.backend_kind == "mujoco" else {"mesh": self.mesh})
             self._backends[condition] = backends.make_backend(self.backend_kind, self.task, condition, **kw)
         return self._backends[condition]
 

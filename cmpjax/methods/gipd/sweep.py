@@ -37,7 +37,8 @@ DEFAULTS = {
     "trials": 10,               # trials per cell and seed
     "backend": "auto",          # mujoco | mjx | auto (mjx on a GPU)
     "shard": True,              # mjx: spread the worlds over all local devices
-    "n_threads": 2,             # mujoco backend threads
+    "n_threads": 2,             # mujoco backend workers
+    "parallel": "process",      # mujoco backend workers: process or thread (see the run defaults)
     "episode_s": None,          # None = the task's episode length
 }
 
@@ -60,6 +61,7 @@ def make_context(run_cfg: dict, sweep_cfg: dict, run_dir: str, log: Callable[[st
 
     run_cfg = merge(RUN_DEFAULTS, run_cfg, where="the run's config.yaml")   # keys added since the run keep defaults
     cfg = dict(run_cfg, backend=sweep_cfg["backend"], n_threads=sweep_cfg["n_threads"],
+               parallel=sweep_cfg["parallel"],
                episode_s=sweep_cfg["episode_s"] if sweep_cfg["episode_s"] is not None else run_cfg["episode_s"])
     kind = pipeline.backends.default_kind() if cfg["backend"] == "auto" else cfg["backend"]
     mesh = sharding.world_mesh() if (sweep_cfg["shard"] and kind == "mjx") else None
