@@ -1,57 +1,56 @@
-"""Cholesky factorisation and SPD solves for small matrices of static size, unrolled.
+"""Cholesky factorisation and SPD solves for small matrices, in plain JAX arithmetic (no LAPACK).
 
 The control tick solves a handful of 3x3 to 7x7 SPD systems per world (task inertia, null-space
 projector, wrench estimate). ``jnp.linalg.solve``/``inv``/``cholesky`` lower each to a LAPACK custom
 call on CPU, and jaxlib's batched LAPACK kernels split a large batch over XLA's intra-op thread
 pool and block a pool thread until the pieces finish: once as many such kernels run side by side
 as the pool has threads (2 on a 2-core machine, at a batch of ~1000 worlds), every pool thread
-waits and the program hangs. Here every step is elementwise arithmetic (``n^3 / 6`` multiply-adds,
-unrolled over the static ``n``), so any batch runs on any backend and vmaps into plain fused loops.
+waits and the program hangs. Here every step is plain arithmetic in an ``n``-step ``fori_loop``
+(one column or row per step: small compiles, no custom call), so any batch runs on any backend.
 
 Every function takes arrays with any leading batch dimensions. Like LAPACK, a matrix that is not
 positive definite gives NaN (a non-positive pivot), never an exception.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
 def cholesky(A: jnp.ndarray) -> jnp.ndarray:
     """Lower-triangular ``L`` with ``A = L L^T``; ``A`` (..., n, n) SPD (only its lower triangle is
-    read)."""
+    read). Column ``j``: ``v = A[:, j] - L L[j]^T`` over the columns done so far, ``L[:, j] = v / sqrt(v_j)``
+    on rows ``>= j``."""
     n = A.shape[-1]
     rows = jnp.arange(n)
-    cols = []
-    for j in range(n):
-        v = A[..., :, j]
-        for k in range(j):
-            v = v - cols[k] * cols[k][..., j:j + 1]
-        cols.append(jnp.where(rows >= j, v / jnp.sqrt(v[..., j:j + 1]), 0.0))
-    return jnp.stack(cols, axis=-1)
+
+    def column(j, L):
+        v = A[..., :, j] - jnp.einsum("...ik,...k->...i", L, L[..., j, :])
+        col = jnp.where(rows >= j, v / jnp.sqrt(v[..., j, None]), 0.0)
+        return L.at[..., :, j].set(col)
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(A))
 
 
 def solve_lower(L: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
     """``X`` with ``L X = B`` (forward substitution); ``L`` (..., n, n) lower, ``B`` (..., n, m)."""
-    n = L.shape[-1]
-    rows = []
-    for i in range(n):
-        r = B[..., i, :]
-        for k in range(i):
-            r = r - L[..., i, k, None] * rows[k]
-        rows.append(r / L[..., i, i, None])
-    return jnp.stack(rows, axis=-2)
+    def row(i, X):      # rows >= i of X are still zero
+        r = B[..., i, :] - jnp.einsum("...k,...km->...m", L[..., i, :], X)
+        return X.at[..., i, :].set(r / L[..., i, i, None])
+
+    return jax.lax.fori_loop(0, L.shape[-1], row, jnp.zeros(jnp.broadcast_shapes(L.shape[:-2], B.shape[:-2]) + B.shape[-2:], B.dtype))
 
 
 def solve_lower_t(L: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
     """``X`` with ``L^T X = B`` (back substitution); ``L`` (..., n, n) lower, ``B`` (..., n, m)."""
     n = L.shape[-1]
-    rows = [None] * n
-    for i in reversed(range(n)):
-        r = B[..., i, :]
-        for k in range(i + 1, n):
-            r = r - L[..., k, i, None] * rows[k]
-        rows[i] = r / L[..., i, i, None]
-    return jnp.stack(rows, axis=-2)
+
+    def row(t, X):      # i = n-1 .. 0; rows <= i of X are still zero
+        i = n - 1 - t
+        r = B[..., i, :] - jnp.einsum("...k,...km->...m", L[..., :, i], X)
+        return X.at[..., i, :].set(r / L[..., i, i, None])
+
+    return jax.lax.fori_loop(0, n, row, jnp.zeros(jnp.broadcast_shapes(L.shape[:-2], B.shape[:-2]) + B.shape[-2:], B.dtype))
 
 
 def spd_solve(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:

@@ -193,7 +193,8 @@ class MujocoBackend:
         return self._build_obs(jax.device_put(np.array(worlds.flat)), worlds.layout)
 
     def status(self, worlds: CPUWorlds) -> WorldStatus:
-        return WorldStatus(failed=jnp.asarray(worlds.failed), reason=jnp.asarray(worlds.reason))
+        """Copies: JAX may read a host array after this returns, and the next step overwrites it."""
+        return WorldStatus(failed=jnp.asarray(np.array(worlds.failed)), reason=jnp.asarray(np.array(worlds.reason)))
 
     def close(self):
         if self._pool is not None:
