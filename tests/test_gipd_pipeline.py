@@ -20,6 +20,9 @@ TINY = ["demos.n=3", "eval.nominal_trials=2",
         "train.ckpt_every=6", "train.batch_size=16", "timing.steps=10", "timing.stages=2",
         "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "policy.ddim_steps=2",
         "select.trials=1", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
+# The module's run keeps the default mujoco worker processes; later runs use the thread pool
+# (bit-for-bit the same, see test_sim_backends) and skip the ~2 s worker start per backend.
+BASE, TINY = TINY, [*TINY, "parallel=thread"]
 
 
 def _script(name):
@@ -34,7 +37,7 @@ def _script(name):
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
-    d = experiment.main("boxflip", ["--out", str(out), *TINY], config_dir=ROOT / "configs" / "gipd")
+    d = experiment.main("boxflip", ["--out", str(out), *BASE], config_dir=ROOT / "configs" / "gipd")
     return Path(d)
 
 

@@ -5,7 +5,7 @@ one GPU: ``--reuse-data DATA_RUN eval.methods=[gipd]``, ``[acp]``, ``[dp]``, eac
 ``--out``. A method's training seed and its evaluation worlds depend on the run's seeds and the
 method's name only (``Context.key_for``, ``_train_cfg``), never on which other methods the run
 holds, so such runs give the numbers one run of all methods gives. :func:`merge_runs` checks that
-the runs really are one comparison (same config but ``eval.methods``, same data-stage results,
+the runs really are one comparison (same config but ``MAY_DIFFER``, same data-stage results,
 same backend and device, each method once) and writes the combined ``tables.md``,
 ``metrics.json`` (with ``merged_from``), ``config.yaml`` and the Fig. 4 plot into a new folder.
 """
@@ -18,6 +18,10 @@ from cmpjax.io import config as config_io
 from cmpjax.io import runs
 from cmpjax.methods.gipd.defaults import DEFAULTS
 from cmpjax.methods.gipd.pipeline import DATA_STAGES, render_report
+
+# Config keys the runs of one comparison may differ in: which methods each ran, and how the C
+# engine spread its worlds over workers (every world steps alone: the same floats either way).
+MAY_DIFFER = ("eval.methods", "n_threads", "parallel")
 
 INFO_KEYS = ("task", "backend", "device", "seed", "train_seed")
 
@@ -36,7 +40,7 @@ def merge_runs(run_dirs, out_dir: str) -> str:
 
     Raises:
       FileNotFoundError: a folder is not a finished run. ValueError: the runs differ in a config
-        key other than ``eval.methods``, in their data stages' results or in ``INFO_KEYS``, or a
+        key other than ``MAY_DIFFER``, in their data stages' results or in ``INFO_KEYS``, or a
         method appears in two runs. Returns the Markdown report.
     """
     run_dirs = list(run_dirs)
@@ -48,7 +52,7 @@ def merge_runs(run_dirs, out_dir: str) -> str:
     cfg0, m0 = loaded[0]
     owner: dict[str, str] = {}
     for d, (cfg, m) in zip(run_dirs, loaded):
-        clash = [k for k in config_io.differences(cfg0, cfg) if k != "eval.methods"]
+        clash = [k for k in config_io.differences(cfg0, cfg) if k not in MAY_DIFFER]
         if clash:
             raise ValueError(f"{d} differs from {run_dirs[0]} in {clash}: not one comparison")
         for k in (*INFO_KEYS, *DATA_STAGES):
