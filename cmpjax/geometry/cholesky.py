@@ -38,7 +38,7 @@ def solve_lower(L: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
         r = B[..., i, :] - jnp.einsum("...k,...km->...m", L[..., i, :], X)
         return X.at[..., i, :].set(r / L[..., i, i, None])
 
-    return jax.lax.fori_loop(0, L.shape[-1], row, jnp.zeros(jnp.broadcast_shapes(L.shape[:-2], B.shape[:-2]) + B.shape[-2:], B.dtype))
+    return jax.lax.fori_loop(0, L.shape[-1], row, _solution_zeros(L, B))
 
 
 def solve_lower_t(L: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
@@ -50,7 +50,12 @@ def solve_lower_t(L: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:
         r = B[..., i, :] - jnp.einsum("...k,...km->...m", L[..., :, i], X)
         return X.at[..., i, :].set(r / L[..., i, i, None])
 
-    return jax.lax.fori_loop(0, n, row, jnp.zeros(jnp.broadcast_shapes(L.shape[:-2], B.shape[:-2]) + B.shape[-2:], B.dtype))
+    return jax.lax.fori_loop(0, n, row, _solution_zeros(L, B))
+
+
+def _solution_zeros(L, B):
+    """Zeros shaped like the solution of ``L X = B`` (batch dimensions broadcast)."""
+    return jnp.zeros(jnp.broadcast_shapes(L.shape[:-2], B.shape[:-2]) + B.shape[-2:], B.dtype)
 
 
 def spd_solve(A: jnp.ndarray, B: jnp.ndarray) -> jnp.ndarray:

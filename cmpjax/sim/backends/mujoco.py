@@ -71,12 +71,6 @@ class CPUWorlds:
         return self.views["reason"]
 
     @property
-    def state(self) -> dict:
-        """time (B,), qpos (B, nq), qvel (B, nv), act (B, na), qacc_warmstart (B, nv)."""
-        r, v = self.raw, self.views
-        return dict(time=r["time"], qpos=r["qpos"], qvel=r["qvel"], act=v["act"], qacc_warmstart=v["qacc_warmstart"])
-
-    @property
     def n_worlds(self) -> int:
         return self.failed.shape[0]
 
@@ -110,7 +104,7 @@ class MujocoBackend:
                                   pair_weight=idx.pair_weight,
                                   elliptic=self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC,
                                   max_qvel=self.max_qvel)
-        self._shapes = mw.raw_shapes(self.model, len(idx.body_ids), idx.npair)
+        self._layout, self._width = mw.raw_layout(mw.raw_shapes(self.model, len(idx.body_ids), idx.npair))
         self._touched: tuple = ()      # model fields overridden at the last reset (restored next)
         self._generation = 0
         self._pool = self._md = self._procs = None
@@ -146,8 +140,8 @@ class MujocoBackend:
             else:
                 varying[name] = val
         restore, self._touched = self._touched, tuple(physics.model)
-        layout, width = mw.raw_layout(self._shapes)
-        spec = mw.buffer_spec(m, width, varying)
+        layout = self._layout
+        spec = mw.buffer_spec(m, self._width, varying)
         self._generation += 1
         if self._procs is not None:
             views = self._procs.attach(B, spec, layout, restore, uniform)
@@ -307,11 +301,7 @@ def _stop_workers(conns, procs):
 
 def _unpack_obs(flat, layout, idx) -> SimObs:
     """``(B, F)`` packed raw buffer + static ``((name, offset, shape), ...)`` -> batched SimObs."""
-    B = flat.shape[0]
-    raw = {}
-    for name, off, shape in layout:
-        n = int(np.prod(shape, dtype=int))
-        raw[name] = flat[:, off:off + n].reshape((B,) + tuple(shape))
+    raw = mw.raw_views(flat, layout)
     frc = raw.pop("frc")
     raw.update({name: frc[:, k] for k, name in enumerate(mw.FRC)})
     return jax.vmap(functools.partial(build_obs, idx=idx))(raw)

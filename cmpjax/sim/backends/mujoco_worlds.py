@@ -84,7 +84,7 @@ def buffer_views(buf, B: int, spec: tuple) -> dict:
 
 
 def raw_views(flat: np.ndarray, layout: tuple) -> dict:
-    """``(B, *shape)`` views into ``flat`` per raw buffer name."""
+    """``(B, *shape)`` slices of ``flat`` per raw buffer name (numpy views, or JAX slices under jit)."""
     B = flat.shape[0]
     return {k: flat[:, o:o + int(np.prod(sh, dtype=int))].reshape((B,) + sh) for k, o, sh in layout}
 
