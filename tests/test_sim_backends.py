@@ -1,5 +1,8 @@
 """Backends: mujoco vs mjx parity on a short scripted contact rollout, per-world physics, and a
 diverging world that is flagged and frozen while the rest of the batch goes on."""
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,6 +110,14 @@ def test_worker_processes_match_threads_bit_for_bit(cpu_result):
         np.testing.assert_array_equal(a, b)
 
 
+def test_worker_module_imports_neither_jax_nor_flax():
+    """The worker processes import only ``mujoco_worlds``; pulling JAX in would cost ~2 s a start."""
+    code = ("import sys, cmpjax.sim.backends.mujoco_worlds; "
+            "print(sorted(m for m in ('jax', 'flax', 'jaxlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
 def test_worker_processes_refuse_stale_worlds_and_report_a_dead_worker(tmp_path):
     with pytest.raises(ValueError, match="parallel"):
         make_backend("mujoco", TASK, n_threads=2, parallel="fork")
@@ -121,9 +132,9 @@ def test_worker_processes_refuse_stale_worlds_and_report_a_dead_worker(tmp_path)
         be.step_control(new, np.zeros((3, 6)))
         assert float(be.observe(new).time[0]) > 0.0
         procs[1].kill()
-        procs[1].join()
+        procs[1].wait()
         with pytest.raises(RuntimeError, match="worker process 1 .* died"):
             be.step_control(new, np.zeros((3, 6)))
     finally:
         be.close()
-    assert not any(p.is_alive() for p in procs)
+    assert all(p.poll() is not None for p in procs)

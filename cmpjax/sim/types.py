@@ -17,6 +17,9 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
+# Failure reason codes of ``WorldStatus.reason``; they live in a JAX-free module for the worker processes.
+from cmpjax.sim.reasons import REASON_DIVERGED, REASON_NAMES, REASON_NAN, REASON_OK, REASON_SIM_WARNING  # noqa: F401
+
 
 @struct.dataclass
 class RobotState:
@@ -130,13 +133,6 @@ class Events:
         return cls(f, f, f, f, f, f, jnp.asarray(0.0, jnp.float32))
 
 
-# Failure reason codes reported per world (``WorldStatus.reason``).
-REASON_OK = 0
-REASON_NAN = 1          # non-finite qpos/qvel/qacc after a step
-REASON_DIVERGED = 2     # |qvel| exceeded the backend's divergence bound
-REASON_SIM_WARNING = 3  # MuJoCo raised a warning (bad control, contact buffer full, ...)
-REASON_NAMES = {REASON_OK: "ok", REASON_NAN: "nan", REASON_DIVERGED: "diverged",
-                REASON_SIM_WARNING: "sim_warning"}
 
 
 @struct.dataclass

@@ -13,7 +13,7 @@ DEFAULTS = {
                                 # (fix it to vary only init and minibatches across train seeds)
     "backend": "auto",          # mujoco | mjx | auto (mjx when JAX sees a GPU)
     "n_threads": 2,             # C-engine workers (mujoco backend)
-    "parallel": "process",      # mujoco backend workers: process (scales with cores; ~2 s to start)
+    "parallel": "process",      # mujoco backend workers: process (scales with cores; ~0.5 s to start)
                                 # or thread (GIL-bound); the same results bit for bit
     "episode_s": None,          # episode length [s]; None = the task's own (smoke tests shorten it)
     "demos": {

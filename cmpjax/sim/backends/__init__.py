@@ -5,16 +5,16 @@
 ``observe(worlds) -> SimObs (B, ...)``, ``status(worlds) -> WorldStatus``, attributes ``name``,
 ``is_jax`` (mjx: every method is pure and jit-able; mujoco: ``worlds`` is a mutable numpy batch),
 ``scene``, ``index``, ``model`` (nominal ``MjModel``). ``auto`` picks ``mjx`` when JAX has a GPU.
+
+JAX is imported on first use, not here: the ``mujoco`` backend's worker processes import
+``backends.mujoco_worlds`` (numpy + MuJoCo only) and start in ~0.5 s instead of ~2 s.
 """
 from __future__ import annotations
-
-import jax
-
-from cmpjax.sim.backends.common import Scene, scene_from_task
 
 
 def default_kind() -> str:
     """``"mjx"`` if JAX sees a GPU, else ``"mujoco"``."""
+    import jax
     return "mjx" if any(d.platform == "gpu" for d in jax.devices()) else "mujoco"
 
 
@@ -26,6 +26,7 @@ def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
       kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``; mjx: ``max_qvel``, ``device``,
         ``mesh`` to shard the world batch over devices, see ``cmpjax.sim.sharding``).
     """
+    from cmpjax.sim.backends.common import Scene, scene_from_task
     scene = task if isinstance(task, Scene) else scene_from_task(task, condition)
     kind = default_kind() if kind == "auto" else kind
     if kind == "mujoco":

@@ -142,10 +142,3 @@ def external_torque(raw: dict) -> jnp.ndarray:
     ``qfrc_smooth = passive - bias + applied + actuator + J^T xfrc``)."""
     return (raw["qfrc_smooth"] + raw["qfrc_constraint"] - raw["qfrc_passive"] - raw["qfrc_actuator"]
             + raw["qfrc_bias"])
-
-
-def normal_force_rows(cone_elliptic: bool, dim) -> np.ndarray:
-    """Number of efc rows whose forces sum to the contact normal force: 1 (elliptic, condim 1)
-    or ``2 (dim - 1)`` (pyramidal, whose edge forces each carry a unit normal component)."""
-    dim = np.asarray(dim)
-    return np.where(cone_elliptic | (dim == 1), 1, 2 * (dim - 1))

@@ -23,7 +23,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from cmpjax.sim.backends.common import Scene, build_obs, normal_force_rows
+from cmpjax.sim.backends.common import Scene, build_obs
+from cmpjax.sim.backends.mujoco_worlds import normal_force_rows
 from cmpjax.sim.sharding import constrain_worlds
 from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsParams, SimObs, WorldStatus
 

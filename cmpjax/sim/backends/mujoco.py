@@ -10,9 +10,9 @@ observation out. This is bit-for-bit the same as keeping one MjData per world.
 Parallelism (``parallel=``):
   ``"thread"``: a thread pool in this process. Simple, but the per-world loop is Python and holds
       the GIL between MuJoCo calls, so it stops scaling at a few threads.
-  ``"process"``: ``n_threads`` spawned worker processes, each stepping a fixed slice of the batch
+  ``"process"``: ``n_threads`` worker processes, each stepping a fixed slice of the batch
       in a memory-mapped buffer shared with this process (no copies; one pipe message per worker
-      per tick). Scales with cores; costs ~2 s to start the workers. Only the worlds of the latest
+      per tick). Scales with cores; the workers start in ~0.5 s. Only the worlds of the latest
       ``reset`` can be stepped.
 
 Health: a world whose step made MuJoCo reset it (bad qpos/qvel/qacc: non-finite or > 1e10),
@@ -29,10 +29,13 @@ import concurrent.futures
 import copy
 import dataclasses
 import functools
-import multiprocessing
+import multiprocessing.connection
 import os
 import pickle
 import shutil
+import socket
+import subprocess
+import sys
 import tempfile
 import weakref
 
@@ -41,11 +44,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+import cmpjax
 from cmpjax.sim.backends import mujoco_worlds as mw
 from cmpjax.sim.backends.common import Scene, build_obs
 from cmpjax.sim.types import REASON_NAN, PhysicsParams, SimObs, WorldStatus
 
 PARALLEL = ("thread", "process")
+_WORKER_ENTRY = ("import sys; from cmpjax.sim.backends.mujoco_worlds import worker_main; "
+                 "worker_main(int(sys.argv[1]))")
 
 
 @dataclasses.dataclass(eq=False)
@@ -224,21 +230,32 @@ def _bounds(B: int, n: int) -> list:
 
 
 class _WorkerProcesses:
-    """``n`` spawned processes running ``mujoco_worlds.worker_main``; each batch buffer is a file
-    (in /dev/shm when it has room) that the workers map and this process unlinks once they have."""
+    """``n`` worker processes running ``mujoco_worlds.worker_main``; each batch buffer is a file
+    (in /dev/shm when it has room) that the workers map and this process unlinks once they have.
+
+    Each worker is a fresh interpreter that imports only ``mujoco_worlds`` (numpy + MuJoCo), with
+    a socket pair as its pipe: unlike ``multiprocessing``'s spawn it does not re-import the user's
+    ``__main__`` script (and JAX with it), so it starts in a fraction of a second.
+    """
 
     def __init__(self, model: mujoco.MjModel, loop: mw.LoopIndex, n: int):
-        ctx = multiprocessing.get_context("spawn")
         blob = pickle.dumps(model)
+        package_root = os.path.dirname(os.path.dirname(os.path.abspath(cmpjax.__file__)))
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+            [package_root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
         self._conns, self._procs = [], []
-        for _ in range(n):
-            parent, child = ctx.Pipe()
-            p = ctx.Process(target=mw.worker_main, args=(child, blob, loop), daemon=True)
-            p.start()
-            child.close()
-            self._conns.append(parent)
-            self._procs.append(p)
-        self._finalizer = weakref.finalize(self, _stop_workers, self._conns, self._procs)
+        try:
+            for _ in range(n):
+                ours, theirs = socket.socketpair()
+                fd = theirs.fileno()
+                p = subprocess.Popen([sys.executable, "-c", _WORKER_ENTRY, str(fd)], pass_fds=(fd,),
+                                     env=env, stdin=subprocess.DEVNULL)
+                theirs.close()
+                self._conns.append(multiprocessing.connection.Connection(ours.detach()))
+                self._procs.append(p)
+        finally:
+            self._finalizer = weakref.finalize(self, _stop_workers, self._conns, self._procs)
+        self._call([("init", blob, loop)] * n)
 
     def attach(self, B: int, spec: tuple, layout: tuple, restore: tuple, uniform: dict) -> dict:
         size = mw.buffer_bytes(B, spec)
@@ -278,8 +295,11 @@ class _WorkerProcesses:
 
     def _dead(self, k: int) -> str:
         p = self._procs[k]
-        p.join(timeout=1.0)
-        return f"mujoco worker process {k} (pid {p.pid}) died, exit code {p.exitcode}"
+        try:
+            p.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            pass
+        return f"mujoco worker process {k} (pid {p.pid}) died, exit code {p.returncode}"
 
     def close(self):
         self._finalizer()
@@ -292,9 +312,11 @@ def _stop_workers(conns, procs):
         except (BrokenPipeError, OSError):
             pass
     for p in procs:
-        p.join(timeout=5.0)
-        if p.is_alive():
-            p.terminate()
+        try:
+            p.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
     for conn in conns:
         conn.close()
 

@@ -13,20 +13,21 @@ file for the worker processes), cut into typed ``(B, ...)`` views by ``buffer_vi
 
 ``step_worlds`` swaps world i's state into one ``(MjModel, MjData)`` pair, steps it, runs
 ``mj_forward`` at the new state and copies the raw observation out: bit-for-bit what one MjData
-per world gives (the warm start is carried). ``worker_main`` is the loop of one worker process.
+per world gives (the warm start is carried). ``worker_main`` is the loop of one worker process (started by ``mujoco._WorkerProcesses``).
 """
 from __future__ import annotations
 
 import copy
 import dataclasses
+import multiprocessing.connection
 import pickle
+import signal
 import traceback
 
 import mujoco
 import numpy as np
 
-from cmpjax.sim.backends.common import normal_force_rows
-from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN
+from cmpjax.sim.reasons import REASON_DIVERGED, REASON_NAN
 
 FRC = ("qfrc_bias", "qfrc_gravcomp", "qfrc_smooth", "qfrc_constraint", "qfrc_passive", "qfrc_actuator")
 
@@ -41,6 +42,14 @@ class LoopIndex:
     pair_weight: np.ndarray   # (ngeom * ngeom, npair)
     elliptic: bool            # elliptic friction cones (one normal-force efc row per contact)
     max_qvel: float           # divergence bound on |qvel| [m/s, rad/s]
+
+
+def normal_force_rows(cone_elliptic: bool, dim) -> np.ndarray:
+    """Number of efc rows whose forces sum to the contact normal force: 1 (elliptic, condim 1)
+    or ``2 (dim - 1)`` (pyramidal, whose edge forces each carry a unit normal component).
+    Shared with the ``mjx`` backend."""
+    dim = np.asarray(dim)
+    return np.where(cone_elliptic | (dim == 1), 1, 2 * (dim - 1))
 
 
 def raw_shapes(model: mujoco.MjModel, nbt: int, npair: int) -> dict:
@@ -185,17 +194,19 @@ def pair_forces(m: mujoco.MjModel, d: mujoco.MjData, li: LoopIndex):
     return fn @ li.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
 
 
-def worker_main(conn, model_bytes: bytes, li: LoopIndex):
+def worker_main(fd: int):
     """One worker process: owns an ``(MjModel, MjData)`` pair and steps its slice of the batch.
 
-    Messages (tuples) on ``conn``, each answered with ``("ok",)`` or ``("error", traceback)``:
+    ``fd`` is its end of a socket pair, read as a ``multiprocessing`` connection. Messages (tuples),
+    each answered with ``("ok",)`` or ``("error", traceback)``:
+      ``("init", model_bytes, loop_index)``: first message, the pickled ``MjModel`` and ``LoopIndex``;
       ``("attach", path, B, spec, layout, lo, hi, restore, uniform)``: map the batch buffer file,
           own worlds ``lo .. hi-1``, reset model fields ``restore`` and apply ``uniform``;
       ``("step", nsteps)``: ``step_worlds`` on its slice;  ``("close",)``: exit (no answer).
     """
-    m = pickle.loads(model_bytes)
-    nominal = copy.deepcopy(m)
-    d = mujoco.MjData(m)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle; it closes us
+    conn = multiprocessing.connection.Connection(fd)
+    m = nominal = d = li = None
     views = raw = None
     lo = hi = 0
     while True:
@@ -206,7 +217,10 @@ def worker_main(conn, model_bytes: bytes, li: LoopIndex):
         if msg[0] == "close":
             return
         try:
-            if msg[0] == "attach":
+            if msg[0] == "init":
+                m, li = pickle.loads(msg[1]), msg[2]
+                nominal, d = copy.deepcopy(m), mujoco.MjData(m)
+            elif msg[0] == "attach":
                 _, path, B, spec, layout, lo, hi, restore, uniform = msg
                 views = raw = None
                 buf = np.memmap(path, dtype=np.uint8, mode="r+", shape=(buffer_bytes(B, spec),))
