@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from cmpjax.io import checkpoints, runs
+from cmpjax.io import checkpoints, compile_cache, runs
 from cmpjax.io import config as config_io
 from cmpjax.methods.gipd import pipeline
 from cmpjax.methods.gipd.defaults import DEFAULTS
@@ -49,6 +49,7 @@ def main(argv=None) -> dict:
     if bad:
         raise SystemExit(f"only execution settings may be overridden ({', '.join(EXECUTION_KEYS)}); got {bad}")
     cfg = changed
+    compile_cache.enable()
     ctx = pipeline.Context(cfg, args.run_dir, print)
     methods = args.methods.split(",") if args.methods else list(cfg["eval"]["methods"])
     pick = lambda given, key: int(cfg["eval"][key]) if given is None else given

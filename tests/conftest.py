@@ -12,10 +12,28 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 
 import contextlib
+import shutil
+import tempfile
 
 import jax
 import numpy as np
 import pytest
+
+from cmpjax.io import compile_cache
+
+# One compilation cache per suite run, shared by the xdist workers (they inherit the variable from
+# the controller, which creates it): the GIPD pipeline tests rerun the same tiny experiment and load
+# its compiled functions instead of compiling them again. Fresh each run, so timings stay cold-start.
+if "PYTEST_XDIST_WORKER" not in os.environ and compile_cache.ENV not in os.environ:
+    os.environ[compile_cache.ENV] = _SUITE_CACHE = tempfile.mkdtemp(prefix="cmpjax-test-jax-cache-")
+else:
+    _SUITE_CACHE = None
+compile_cache.enable()
+
+
+def pytest_unconfigure(config):
+    if _SUITE_CACHE:
+        shutil.rmtree(_SUITE_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

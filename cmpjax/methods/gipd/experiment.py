@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from cmpjax.io import compile_cache
 from cmpjax.io import config as config_io
 from cmpjax.io import runs
 from cmpjax.methods.gipd.defaults import DEFAULTS
@@ -82,6 +83,7 @@ def main(task: str, argv: list[str] | None = None, config_dir: str | os.PathLike
         runs.atomic_write_text(os.path.join(run_dir, "config.yaml"), config_io.dump_yaml(cfg))
     log = runs.Tee(os.path.join(run_dir, "log.txt"))
     log(f"[gipd] task={task} preset={preset.name} run={run_dir}")
+    log(f"[gipd] compilation cache: {compile_cache.enable() or 'off'}")
     from cmpjax.methods.gipd import pipeline  # heavy imports after argument errors are reported
 
     if args.reuse_data:

@@ -146,6 +146,7 @@ def main(argv: list[str] | None = None, config_dir: str | None = None) -> str:
     from pathlib import Path
 
     from cmpjax.eval import plots
+    from cmpjax.io import compile_cache
     from cmpjax.io import config as config_io
     from cmpjax.io import runs
     from cmpjax.methods.gipd.experiment import resolve_preset
@@ -177,6 +178,7 @@ def main(argv: list[str] | None = None, config_dir: str | None = None) -> str:
         runs.atomic_write_text(os.path.join(sweep_dir, "sweep_config.yaml"), config_io.dump_yaml(cfg))
     log = runs.Tee(os.path.join(sweep_dir, "log.txt"))
     log(f"[sweep] run={run_dir} sweep={sweep_dir}")
+    log(f"[sweep] compilation cache: {compile_cache.enable() or 'off'}")
     run_cfg = config_io.load_yaml(os.path.join(run_dir, "config.yaml"))
     ctx = make_context(run_cfg, cfg, run_dir, log)
     t0 = time.time()
