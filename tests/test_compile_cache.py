@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from cmpjax.io import compile_cache
 
 # One process: enable the cache, compile a fresh function, report the cache's hit/miss events.
@@ -53,3 +55,9 @@ def test_prune_deletes_the_oldest_entries_down_to_the_kept_fraction(tmp_path):
     assert compile_cache.prune(tmp_path, max_bytes=1000) == 0           # at the bound: nothing goes
     assert compile_cache.prune(tmp_path, max_bytes=500) == 6            # down to 0.8 * 500 bytes
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"entry_{i}" for i in range(6, 10)]
+
+
+def test_a_directory_that_cannot_be_made_turns_the_cache_off_with_a_warning(tmp_path):
+    (tmp_path / "file").write_text("not a directory")
+    with pytest.warns(UserWarning, match="compilation cache off.*file/jax"):
+        assert compile_cache.enable(tmp_path / "file" / "jax") is None

@@ -19,6 +19,7 @@ as trusted code.
 from __future__ import annotations
 
 import os
+import warnings
 
 ENV = "CMPJAX_COMPILATION_CACHE"
 MAX_BYTES = 2 << 30     # 2 GiB
@@ -59,7 +60,8 @@ def prune(path: str | os.PathLike, max_bytes: int, keep_fraction: float = 0.8) -
 
 def enable(path: str | os.PathLike | None = None, max_bytes: int = MAX_BYTES,
            min_compile_s: float = MIN_COMPILE_S) -> str | None:
-    """Turn the persistent compilation cache on; returns its directory, or None when it is off.
+    """Turn the persistent compilation cache on; returns its directory, or None when it is off
+    (also, with a warning, when the directory cannot be created).
 
     Args:
       path: cache directory; default ``$CMPJAX_COMPILATION_CACHE`` or :func:`default_dir`.
@@ -77,9 +79,10 @@ def enable(path: str | os.PathLike | None = None, max_bytes: int = MAX_BYTES,
     path = os.fspath(path if path is not None else (setting or default_dir()))
     try:
         os.makedirs(path, exist_ok=True)
-    except OSError as e:
-        raise OSError(f"compilation cache directory {path!r} cannot be created ({e}); "
-                      f"set {ENV}=PATH or {ENV}=0") from e
+    except OSError as e:       # a speed-up only: warn and run without it
+        warnings.warn(f"compilation cache off: directory {path!r} cannot be created ({e}); "
+                      f"set {ENV}=PATH or {ENV}=0", stacklevel=2)
+        return None
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
     if max_bytes >= 0:
