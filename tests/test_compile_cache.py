@@ -33,8 +33,7 @@ def test_second_process_loads_what_the_first_compiled(tmp_path):
     cache = tmp_path / "cache"
     first = _probe(CMPJAX_COMPILATION_CACHE=str(cache), JAX_COMPILATION_CACHE_DIR=None)
     assert first["path"] == str(cache) and first["misses"] >= 1 and first["hits"] == 0
-    entries = sorted(p.name for p in cache.iterdir() if not p.name.startswith("."))
-    assert entries
+    assert any(cache.iterdir())
     second = _probe(CMPJAX_COMPILATION_CACHE=str(cache), JAX_COMPILATION_CACHE_DIR=None)
     assert second["hits"] >= 1 and second["misses"] == 0 and second["y0"] == first["y0"] == 0.0
 

@@ -21,7 +21,7 @@ TINY = ["demos.n=3", "eval.nominal_trials=2",
         "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "policy.ddim_steps=2",
         "select.trials=1", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
 # The module's run keeps the default mujoco worker processes; later runs use the thread pool
-# (bit-for-bit the same, see test_sim_backends) and skip the ~2 s worker start per backend.
+# (bit-for-bit the same, see test_sim_backends) and skip the ~0.5 s worker start per backend.
 BASE, TINY = TINY, [*TINY, "parallel=thread"]
 
 

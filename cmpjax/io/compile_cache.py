@@ -75,7 +75,7 @@ def enable(path: str | os.PathLike | None = None, max_bytes: int = MAX_BYTES,
     if path is None and setting.lower() in OFF:
         return None
     if path is None and jax.config.jax_compilation_cache_dir:
-        return jax.config.jax_compilation_cache_dir      # the user's own JAX setting wins
+        return jax.config.jax_compilation_cache_dir      # set by the user (or an earlier enable): kept
     path = os.fspath(path if path is not None else (setting or default_dir()))
     try:
         os.makedirs(path, exist_ok=True)

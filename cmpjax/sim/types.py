@@ -133,8 +133,6 @@ class Events:
         return cls(f, f, f, f, f, f, jnp.asarray(0.0, jnp.float32))
 
 
-
-
 @struct.dataclass
 class WorldStatus:
     """Per-world health: ``failed`` (bool) and ``reason`` (int32 code, see ``REASON_NAMES``).

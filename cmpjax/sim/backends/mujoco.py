@@ -247,10 +247,10 @@ class _WorkerProcesses:
         try:
             for _ in range(n):
                 ours, theirs = socket.socketpair()
-                fd = theirs.fileno()
-                p = subprocess.Popen([sys.executable, "-c", _WORKER_ENTRY, str(fd)], pass_fds=(fd,),
-                                     env=env, stdin=subprocess.DEVNULL)
-                theirs.close()
+                with theirs:          # the worker's end, closed here once it has been passed on
+                    fd = theirs.fileno()
+                    p = subprocess.Popen([sys.executable, "-c", _WORKER_ENTRY, str(fd)], pass_fds=(fd,),
+                                         env=env, stdin=subprocess.DEVNULL)
                 self._conns.append(multiprocessing.connection.Connection(ours.detach()))
                 self._procs.append(p)
         finally:

@@ -13,7 +13,8 @@ file for the worker processes), cut into typed ``(B, ...)`` views by ``buffer_vi
 
 ``step_worlds`` swaps world i's state into one ``(MjModel, MjData)`` pair, steps it, runs
 ``mj_forward`` at the new state and copies the raw observation out: bit-for-bit what one MjData
-per world gives (the warm start is carried). ``worker_main`` is the loop of one worker process (started by ``mujoco._WorkerProcesses``).
+per world gives (the warm start is carried). ``worker_main`` is the loop of one worker process
+(started by ``mujoco._WorkerProcesses``).
 """
 from __future__ import annotations
 
