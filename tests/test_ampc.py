@@ -120,8 +120,13 @@ def _params(model, H):
                            qd_max=jnp.asarray(robots.FR3_QD_MAX), tau_max=jnp.asarray(robots.FR3_TAU_MAX))
 
 
-@pytest.mark.slow  # XLA compile of the 7-DoF iLQR step takes minutes on the shared 2-core CI box
-def test_ampc_receding_horizon_tracks_and_respects_limits():
+@pytest.mark.parametrize("contact", ["free", "cim"])
+def test_ampc_receding_horizon_tracks_and_respects_limits(contact):
+    """60 MPC ticks (0.3 s) towards a TCP goal 2 cm below the start, on a plant that is the
+    prediction model: with the CIM off ("free") and with it on ("cim": the eq. 18 wrench then acts
+    in the plant as predicted). Torques stay within the limits, each solve's cost never rises, and
+    the TCP closes most of the distance. (A plant without the CIM under a CIM prediction does not
+    track: the MPC leaves the predicted CIM pull to do the work.)"""
     model = _fr3_model()
     H = 10
     params = _params(model, H)
@@ -137,11 +142,10 @@ def test_ampc_receding_horizon_tracks_and_respects_limits():
     @jax.jit
     def tick(state, q, qd):
         ref = ampc.make_reference(model, params, comp, q, p_ref, R_ref, w, 0.1, jnp.array([0.0, 0.0, 1.0]))
+        if contact == "free":
+            ref = ref.replace(K=jnp.zeros_like(ref.K), D=jnp.zeros_like(ref.D), lam_d=jnp.zeros_like(ref.lam_d))
         state, (tau, sol) = ampc.step(model, params, state, q, qd, ref)
-        # plant: the prediction model itself (no contact stiffness in the plant: K = D = lam = 0)
-        free = ref.replace(K=jnp.zeros_like(ref.K), D=jnp.zeros_like(ref.D), lam_d=jnp.zeros_like(ref.lam_d))
-        qdd = ampc.forward_dynamics(model, q, qd, tau, jax.tree.map(lambda a: a[0], free))
-        qd = qd + params.dt * qdd
+        qd = qd + params.dt * ampc.forward_dynamics(model, q, qd, tau, jax.tree.map(lambda a: a[0], ref), params.dt)
         return state, q + params.dt * qd, qd, tau, sol
 
     state = ampc.init(model, q, H)
@@ -151,4 +155,23 @@ def test_ampc_receding_horizon_tracks_and_respects_limits():
         assert np.all(np.abs(np.asarray(tau)) <= np.asarray(robots.FR3_TAU_MAX) + 1e-4)
         assert np.all(np.diff(np.asarray(sol.costs)) <= 1e-3 * np.abs(np.asarray(sol.costs[:-1])))
     d1 = float(jnp.linalg.norm(model.fk(q)[0] - goal))
-    assert d1 < 0.7 * d0 and np.all(np.isfinite(np.asarray(q)))
+    assert d1 < 0.35 * d0 and np.all(np.isfinite(np.asarray(q)))
+
+
+def test_batched_ampc_step_has_no_lapack_call():
+    """The whole AMPC tick (reference by differential IK, iLQR solve with the eq. 17-18 model),
+    vmapped over worlds, lowers to elementwise code only: no LAPACK custom call that could block
+    XLA's CPU thread pool at large batches (see cmpjax/geometry/cholesky.py)."""
+    model = _fr3_model()
+    H, B = 4, 256
+    params = _params(model, H)
+    q = jnp.broadcast_to(jnp.asarray(robots.FR3_Q_HOME, jnp.float32), (B, 7))
+    p0, R0 = model.fk(q[0])
+
+    def tick(q, qd):
+        ref = ampc.make_reference(model, params, ampc.ComplianceParams(), q, jnp.broadcast_to(p0, (H, 3)),
+                                  jnp.broadcast_to(R0, (H, 3, 3)), jnp.zeros((H, 6)), 0.1, jnp.array([0.0, 0.0, 1.0]))
+        return ampc.step(model, params, ampc.init(model, q, H), q, qd, ref)[1][0]
+
+    text = jax.jit(jax.vmap(tick)).lower(q, jnp.zeros_like(q)).as_text()
+    assert "lapack" not in text.lower() and "custom_call" not in text

@@ -6,6 +6,10 @@
   ``(p_c, R_c)`` (base frame, position m / rotation vector rad) and ``edot_x = -J qd`` (the
   reference twist is 0); ``K, D`` are diagonal ``(6,)``. Discretised by semi-implicit Euler
   with step ``dt`` and the CIM damping taken implicitly (see :func:`forward_dynamics`).
+  The CIM wrench is part of the prediction only: :func:`step` returns the MPC torque ``u_0``, and
+  the MPC counts on the environment to supply ``lambda_c``. In free space under a CIM prediction it
+  leaves the predicted pull toward ``p_c`` to do the work and barely moves (set ``K = D =
+  lambda_d = 0`` there; ``tests/test_ampc.py`` runs both cases).
 * MPC problem (eq. 16) in joint space over ``x = (q, qd)``, ``u = tau``:
   ``||x_d(T) - x(T)||_Qf^2 + sum_t ||x_d - x||_Q^2 + ||u - u_ref||_R^2`` with torque box limits
   (clamped iLQR, :mod:`cmpjax.control.ilqr`) and the state box as a quadratic penalty outside
@@ -35,7 +39,7 @@ from flax import struct
 
 from cmpjax._checks import trailing
 from cmpjax.control import ilqr
-from cmpjax.geometry import quaternion
+from cmpjax.geometry import cholesky, quaternion
 
 
 # ------------------------------------------------------------------------------------------------
@@ -331,7 +335,7 @@ def forward_dynamics(model: ArmModel, q, qd, tau, ref: StepReference, dt=0.0) ->
     J = model.jacobian(q)
     lam = _cim_wrench(p, R, J, qd, ref)
     A = model.inertia(q) + dt * (J.T * ref.D) @ J
-    return jnp.linalg.solve(A, tau + J.T @ lam - model.bias(q, qd))
+    return cholesky.spd_solve(A, tau + J.T @ lam - model.bias(q, qd))
 
 
 def mpc_problem(model: ArmModel, params: AMPCParams) -> ilqr.Problem:
@@ -389,7 +393,7 @@ def differential_ik(model: ArmModel, q0, p_ref, R_ref, dt: float, damping: float
         J = model.jacobian(q)
         e = pose_error(p_t, R_t, p, R)
         A = J @ J.T + damping ** 2 * eye6
-        Jpinv = J.T @ jnp.linalg.inv(A)
+        Jpinv = cholesky.spd_solve(A, J).T          # J^T A^-1, A symmetric
         dq = Jpinv @ e + (jnp.eye(model.n, dtype=q.dtype) - Jpinv @ J) @ (null_gain * (q_rest - q))
         return jnp.clip(q + dq, lo, hi)
 

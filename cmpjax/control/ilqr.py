@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cmpjax._checks import positive
+from cmpjax.geometry import cholesky
 
 
 @struct.dataclass
@@ -139,8 +140,8 @@ def _backward(lin, mu):
         Quu = luu_t + fu_t.T @ Vxx @ fu_t
         Qux = lux_t + fu_t.T @ Vxx @ fx_t
         Quu = 0.5 * (Quu + Quu.T)
-        L = jnp.linalg.cholesky(Quu + mu * jnp.eye(m, dtype=Quu.dtype))
-        sol = jax.scipy.linalg.cho_solve((L, True), jnp.concatenate([Qu[:, None], Qux], axis=1))
+        L = cholesky.cholesky(Quu + mu * jnp.eye(m, dtype=Quu.dtype))
+        sol = cholesky.solve_lower_t(L, cholesky.solve_lower(L, jnp.concatenate([Qu[:, None], Qux], axis=1)))
         k, K = -sol[:, 0], -sol[:, 1:]
         Vx = Qx + K.T @ Quu @ k + K.T @ Qu + Qux.T @ k
         Vxx = Qxx + K.T @ Quu @ K + K.T @ Qux + Qux.T @ K
