@@ -5,10 +5,11 @@
 * GMM EM (full covariance) time for N = 1e4..1e6, K = 2..8, against scikit-learn's
   ``GaussianMixture`` with the same tol / max_iter / reg_covar (also per EM iteration).
 * One AMPC solve (7-DoF FR3 rigid-chain model with the contact model, iLQR) per second for
-  horizons 20..50, plus its compile time.
+  horizons 20..50, plus its compile time; ``--ampc-worlds 1,64,1024`` also times one vmapped solve
+  over that many worlds (joint states perturbed by 0.05 rad), in world solves per second.
 
 Usage: ``python benchmarks/bench_assembly_blocks.py [--quick] [--ampc] [--sections ddvfa,gmm,ampc]
-[--ddvfa-sizes ...] [--gmm-sizes ...] [--gmm-ks ...] [--baseline-max N]``. ``--quick`` runs the
+[--ddvfa-sizes ...] [--gmm-sizes ...] [--gmm-ks ...] [--ampc-worlds ...] [--baseline-max N]``. ``--quick`` runs the
 small sizes (CPU, < 1 min); AMPC is skipped in quick mode unless ``--ampc`` (its XLA compile
 alone takes minutes on a loaded 2-core CPU). Runs unchanged on a GPU.
 """
@@ -125,7 +126,7 @@ def bench_gmm(ns, ks, baseline_max):
     return out
 
 
-def bench_ampc(horizons):
+def bench_ampc(horizons, worlds=(1,)):
     from cmpjax.control import ampc
     from cmpjax.control import ilqr
 
@@ -155,19 +156,20 @@ def bench_ampc(horizons):
         p_ref = p0 + jnp.linspace(0, 1, H)[:, None] * jnp.array([0.0, 0.0, -0.02])
         R_ref = jnp.broadcast_to(R0, (H, 3, 3))
 
-        @jax.jit
-        def tick(state, q, qd):
+        def solve(q, qd):
             ref = ampc.make_reference(model, params, comp, q, p_ref, R_ref, jnp.zeros((H, 6)), 0.2,
                                       jnp.array([0.0, 0.0, -1.0]))
-            return ampc.step(model, params, state, q, qd, ref)
+            return ampc.step(model, params, ampc.init(model, q, H), q, qd, ref)
 
-        state = ampc.init(model, q, H)
-        t0 = time.perf_counter()
-        jax.block_until_ready(tick(state, q, jnp.zeros(n)))
-        t_compile = time.perf_counter() - t0
-        t = best_time(lambda: tick(state, q, jnp.zeros(n)), reps=5)
-        out.append({"horizon": H, "ilqr_iters": params.solver.max_iter, "solve_s": t, "solves_per_s": 1.0 / t,
-                    "compile_s": t_compile})
+        for B in worlds:
+            tick = jax.jit(solve if B == 1 else jax.vmap(solve))
+            qs = q if B == 1 else q + 0.05 * jax.random.normal(jax.random.key(0), (B, n))
+            t0 = time.perf_counter()
+            jax.block_until_ready(tick(qs, jnp.zeros_like(qs)))
+            t_compile = time.perf_counter() - t0
+            t = best_time(lambda: tick(qs, jnp.zeros_like(qs)), reps=5 if B == 1 else 2)
+            out.append({"horizon": H, "worlds": B, "ilqr_iters": params.solver.max_iter, "solve_s": t,
+                        "solves_per_s": 1.0 / t, "world_solves_per_s": B / t, "compile_s": t_compile})
     return out
 
 
@@ -179,6 +181,7 @@ def main():
     ap.add_argument("--ddvfa-sizes", default=None, help="stream sizes (default 1e3..1e6; quick 1e3,1e4)")
     ap.add_argument("--gmm-sizes", default=None, help="EM sample counts (default 1e4..1e6; quick 1e4)")
     ap.add_argument("--gmm-ks", default=None, help="component counts (default 2,4,8; quick 2,4)")
+    ap.add_argument("--ampc-worlds", default="1", help="AMPC batch sizes (vmapped worlds per solve), e.g. 1,64,1024")
     ap.add_argument("--baseline-max", type=int, default=None,
                     help="largest size that also runs the NumPy / scikit-learn baseline (default 1e5 ART, 1e6 EM)")
     args = ap.parse_args()
@@ -200,7 +203,7 @@ def main():
                                ints(args.gmm_ks, [2, 4] if q else [2, 4, 8]),
                                baseline_max=args.baseline_max or (10_000 if q else 1_000_000))
     if "ampc" in sections:
-        res["ampc"] = bench_ampc([20] if q else [20, 50])
+        res["ampc"] = bench_ampc([20] if q else [20, 50], ints(args.ampc_worlds, [1]))
     print(json.dumps(res, indent=1))
 
 
