@@ -19,7 +19,9 @@ TINY = ["demos.n=3", "eval.nominal_trials=2",
         "eval.challenging_trials=2", "train.steps=12", "train.warmup=2", "train.val_every=6",
         "train.ckpt_every=6", "train.batch_size=16", "timing.steps=10", "timing.stages=2",
         "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "policy.ddim_steps=2",
-        "select.trials=1", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
+        "select.trials=2", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
+# select.trials equals the evaluation's trials, so selection and evaluation share their compiled
+# rollouts (the batch size is part of the program): 18 s less for the module's run.
 # The module's run keeps the default mujoco worker processes; later runs use the thread pool
 # (bit-for-bit the same, see test_sim_backends) and skip the ~0.5 s worker start per backend.
 BASE, TINY = TINY, [*TINY, "parallel=thread"]
@@ -65,8 +67,8 @@ def test_checkpoint_selection(run_dir):
     m = json.loads((run_dir / "metrics.json").read_text())
     for method in ("gipd", "acp", "dp"):
         r = m["select"][method]
-        assert r["n"] == 1 and set(r["candidates"]) == {"6", "12"}
-        assert all(0 <= v <= 1 for v in r["candidates"].values())
+        assert r["n"] == 2 and set(r["candidates"]) == {"6", "12"}
+        assert all(0 <= v <= 2 for v in r["candidates"].values())          # successes of 2
         best = max(r["candidates"].items(), key=lambda kv: (kv[1], int(kv[0])))[0]
         assert r["selected_step"] == int(best)
         ema = checkpoints.Manager(str(run_dir / "data" / f"ckpt_{method}"), keep=None).restore(int(best))[0]
@@ -342,7 +344,7 @@ def test_restarts_retrain_until_validation_accepts(run_dir, tmp_path):
     assert same(leaves(chosen, sel["selected_step"]), policy())
     experiment.main("boxflip", ["--resume", str(new)], config_dir=ROOT / "configs" / "gipd")
     assert json.loads((new / "stages.json").read_text()) == stages
-    # restart 1 stage by stage (the tiny DP may pass its one validation world, ending the loop above)
+    # restart 1 stage by stage (the tiny DP may pass both its validation worlds, ending the loop above)
     ctx = pipeline.Context(config_io.merge(DEFAULTS, config_io.load_yaml(new / "config.yaml")), str(new),
                            log=lambda m: None)
     if n_done == 1:
