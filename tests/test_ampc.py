@@ -120,42 +120,43 @@ def _params(model, H):
                            qd_max=jnp.asarray(robots.FR3_QD_MAX), tau_max=jnp.asarray(robots.FR3_TAU_MAX))
 
 
-@pytest.mark.parametrize("contact", ["free", "cim"])
-def test_ampc_receding_horizon_tracks_and_respects_limits(contact):
+def test_ampc_receding_horizon_tracks_and_respects_limits():
     """60 MPC ticks (0.3 s) towards a TCP goal 2 cm below the start, on a plant that is the
-    prediction model: with the CIM off ("free") and with it on ("cim": the eq. 18 wrench then acts
-    in the plant as predicted). Torques stay within the limits, each solve's cost never rises, and
-    the TCP closes most of the distance. (A plant without the CIM under a CIM prediction does not
-    track: the MPC leaves the predicted CIM pull to do the work.)"""
+    prediction model, for two worlds in one vmapped tick: the CIM off (world 0) and on (world 1;
+    the eq. 18 wrench then acts in the plant as predicted). Torques stay within the limits, each
+    solve's cost never rises, and the TCP closes most of the distance. (A plant without the CIM
+    under a CIM prediction does not track: the MPC leaves the predicted CIM pull to do the work.)"""
     model = _fr3_model()
     H = 10
     params = _params(model, H)
     comp = ampc.ComplianceParams()
-    q = jnp.asarray(robots.FR3_Q_HOME, jnp.float32)
-    qd = jnp.zeros(7)
-    p0, R0 = model.fk(q)
+    q0 = jnp.asarray(robots.FR3_Q_HOME, jnp.float32)
+    p0, R0 = model.fk(q0)
     goal = p0 + jnp.array([0.0, 0.0, -0.02])
     p_ref = jnp.broadcast_to(goal, (H, 3))
     R_ref = jnp.broadcast_to(R0, (H, 3, 3))
     w = jnp.zeros((H, 6))
+    cim = jnp.array([0.0, 1.0])
 
     @jax.jit
-    def tick(state, q, qd):
+    @jax.vmap
+    def tick(state, q, qd, on):
         ref = ampc.make_reference(model, params, comp, q, p_ref, R_ref, w, 0.1, jnp.array([0.0, 0.0, 1.0]))
-        if contact == "free":
-            ref = ref.replace(K=jnp.zeros_like(ref.K), D=jnp.zeros_like(ref.D), lam_d=jnp.zeros_like(ref.lam_d))
+        ref = ref.replace(K=on * ref.K, D=on * ref.D, lam_d=on * ref.lam_d)
         state, (tau, sol) = ampc.step(model, params, state, q, qd, ref)
         qd = qd + params.dt * ampc.forward_dynamics(model, q, qd, tau, jax.tree.map(lambda a: a[0], ref), params.dt)
         return state, q + params.dt * qd, qd, tau, sol
 
-    state = ampc.init(model, q, H)
-    d0 = float(jnp.linalg.norm(model.fk(q)[0] - goal))
+    q, qd = jnp.stack([q0, q0]), jnp.zeros((2, 7))
+    state = jax.vmap(lambda q: ampc.init(model, q, H))(q)
+    d0 = float(jnp.linalg.norm(p0 - goal))
     for _ in range(60):
-        state, q, qd, tau, sol = tick(state, q, qd)
+        state, q, qd, tau, sol = tick(state, q, qd, cim)
         assert np.all(np.abs(np.asarray(tau)) <= np.asarray(robots.FR3_TAU_MAX) + 1e-4)
-        assert np.all(np.diff(np.asarray(sol.costs)) <= 1e-3 * np.abs(np.asarray(sol.costs[:-1])))
-    d1 = float(jnp.linalg.norm(model.fk(q)[0] - goal))
-    assert d1 < 0.35 * d0 and np.all(np.isfinite(np.asarray(q)))
+        c = np.asarray(sol.costs)
+        assert np.all(np.diff(c, axis=1) <= 1e-3 * np.abs(c[:, :-1]))
+    d1 = np.linalg.norm(np.asarray(jax.vmap(model.fk)(q)[0]) - np.asarray(goal), axis=1)
+    assert np.all(d1 < 0.35 * d0) and np.all(np.isfinite(np.asarray(q))), d1
 
 
 def test_batched_ampc_step_has_no_lapack_call():
