@@ -111,34 +111,6 @@ def test_resume_refuses_changed_config(run_dir):
         experiment.main("boxflip", ["--resume", str(run_dir), "seed=5"], config_dir=ROOT / "configs" / "gipd")
 
 
-def test_reuse_data_retrains_on_the_same_data(run_dir, tmp_path):
-    """--reuse-data with another train_seed: the data stages are copied (same bytes, not rerun),
-    training starts from a different init, and a key the data depends on is refused up front."""
-    import jax
-    import numpy as np
-    from cmpjax.methods.gipd import pipeline
-    from cmpjax.methods.gipd import policy as gpolicy
-    new = Path(experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY,
-                                           "train_seed=7", "select.trials=0", "eval.methods=[gipd]", "eval.nominal_trials=1",
-                                           "eval.challenging_trials=1", "eval.plot=false"],
-                               config_dir=ROOT / "configs" / "gipd"))
-    log = (new / "log.txt").read_text()
-    for stage in pipeline.DATA_STAGES:
-        assert f"[resume] stage {stage!r} already done" in log
-    for name in ("demos.npz", "labels.npz", "replay.npz", "curriculum_labels.npz", "timing_models.npz"):
-        assert (new / "data" / name).read_bytes() == (run_dir / "data" / name).read_bytes(), name
-    m = json.loads((new / "metrics.json").read_text())
-    assert m["seed"] == 0 and m["train_seed"] == 7 and list(m["eval"]["nominal"]) == ["gipd"]
-    a = jax.tree_util.tree_leaves(gpolicy.load_policy(str(run_dir / "data" / "policy_gipd"))[0].variables)
-    b = jax.tree_util.tree_leaves(gpolicy.load_policy(str(new / "data" / "policy_gipd"))[0].variables)
-    assert len(a) == len(b) and any(not np.allclose(x, y) for x, y in zip(a, b))
-    n_runs = len(list((tmp_path / "gipd_boxflip").iterdir()))
-    with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY, "seed=3"],
-                        config_dir=ROOT / "configs" / "gipd")
-    assert len(list((tmp_path / "gipd_boxflip").iterdir())) == n_runs   # no run folder made
-
-
 def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
     """A DP-only run on the same data (--reuse-data, eval.methods=[dp]) trains the same weights and
     scores the same evaluation cells as the all-methods run; merged with that run's GIPD+ACP half,
@@ -311,37 +283,44 @@ def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
         assert np.array_equal(val_windows(method, train_seed=3), val_windows(method, train_seed=5, split_seed=3))
 
 
-def test_restarts_retrain_until_validation_accepts(run_dir, tmp_path):
-    """select.restarts on the run's data (DP only). End to end: the first training is the
-    all-methods run's own (same selection scores), the trainings stop at the first one whose best
-    checkpoint passes select.accept of the validation worlds, the saved policy is the EMA of the
-    chosen training's selected checkpoint, and --resume reruns nothing. A restart trained on the
-    same data has other weights; its selection replaces the policy only when it beats the
-    incumbent. Settings that cannot work are refused up front."""
+def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp_path):
+    """--reuse-data with another train_seed and select.restarts (DP only), end to end. The data
+    stages are copied (same bytes, not rerun) and training starts from another init than the
+    all-methods run's. The trainings stop at the first one whose best checkpoint passes
+    select.accept of the validation worlds, the saved policy is the EMA of the chosen training's
+    selected checkpoint, and --resume reruns nothing. A restart trained on the same data has other
+    weights; its selection replaces the policy only when it beats the incumbent. A key the data
+    depends on, and settings that cannot work, are refused up front."""
     import jax
     import numpy as np
     from cmpjax.io import checkpoints
     from cmpjax.io import config as config_io
     from cmpjax.methods.gipd import pipeline
     from cmpjax.methods.gipd.defaults import DEFAULTS
-    args = ["--reuse-data", str(run_dir), *TINY, "eval.methods=[dp]", "select.restarts=2", "select.accept=1.0",
-            "eval.nominal_trials=1", "eval.challenging_trials=1"]
+    args = ["--reuse-data", str(run_dir), *TINY, "train_seed=7", "eval.methods=[dp]", "select.restarts=2",
+            "select.accept=1.0", "eval.plot=false"]
     new = Path(experiment.main("boxflip", ["--out", str(tmp_path), *args], config_dir=ROOT / "configs" / "gipd"))
-    sel = json.loads((new / "metrics.json").read_text())["select"]["dp"]
-    full = json.loads((run_dir / "metrics.json").read_text())["select"]["dp"]
-    assert sel["restarts"][0] == full
+    log = (new / "log.txt").read_text()
+    for stage in pipeline.DATA_STAGES:
+        assert f"[resume] stage {stage!r} already done" in log
+    for name in ("demos.npz", "labels.npz", "replay.npz", "curriculum_labels.npz", "timing_models.npz"):
+        assert (new / "data" / name).read_bytes() == (run_dir / "data" / name).read_bytes(), name
+    m = json.loads((new / "metrics.json").read_text())
+    assert m["seed"] == 0 and m["train_seed"] == 7 and list(m["eval"]["nominal"]) == ["dp"]
+    sel = m["select"]["dp"]
     n_done = next((i + 1 for i, r in enumerate(sel["restarts"]) if r["best"] == r["n"]), 2)
-    assert len(sel["restarts"]) == n_done
+    assert len(sel["restarts"]) == n_done and sel["restarts"][0]["n"] == 2
     stages = json.loads((new / "stages.json").read_text())
     assert {f"train_dp_r{r}" for r in range(1, n_done)} <= set(stages) and f"train_dp_r{n_done}" not in stages
     best = [r["best"] for r in sel["restarts"]]
     assert sel["selected_restart"] == best.index(max(best))          # strictly better replaces; ties keep the earlier
-    leaves = lambda tag, step: jax.tree_util.tree_leaves(checkpoints.Manager(
-        str(new / "data" / f"ckpt_{tag}"), keep=None).restore(step)[0]["ema_params"])
+    leaves = lambda run, tag, step: jax.tree_util.tree_leaves(checkpoints.Manager(
+        str(run / "data" / f"ckpt_{tag}"), keep=None).restore(step)[0]["ema_params"])
     policy = lambda: jax.tree_util.tree_leaves(checkpoints.restore(str(new / "data" / "policy_dp"))[0]["variables"])
     same = lambda a, b: len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not same(leaves(new, "dp", 12), leaves(run_dir, "dp", 12))    # train_seed 7, not 0
     chosen = pipeline.restart_tag("dp", sel["selected_restart"])
-    assert same(leaves(chosen, sel["selected_step"]), policy())
+    assert same(leaves(new, chosen, sel["selected_step"]), policy())
     experiment.main("boxflip", ["--resume", str(new)], config_dir=ROOT / "configs" / "gipd")
     assert json.loads((new / "stages.json").read_text()) == stages
     # restart 1 stage by stage (the tiny DP may pass both its validation worlds, ending the loop above)
@@ -349,17 +328,22 @@ def test_restarts_retrain_until_validation_accepts(run_dir, tmp_path):
                            log=lambda m: None)
     if n_done == 1:
         pipeline.stage_train_diffusion(ctx, "dp", 1)
-    assert any(not np.allclose(x, y) for x, y in zip(leaves("dp", 12), leaves("dp_r1", 12)))
+    assert any(not np.allclose(x, y) for x, y in zip(leaves(new, "dp", 12), leaves(new, "dp_r1", 12)))
     before = policy()
     kept = pipeline.stage_select(ctx, "dp", 1, incumbent=10 ** 6)
     assert not kept["saved"] and same(policy(), before)
     won = pipeline.stage_select(ctx, "dp", 1, incumbent=-1)
-    assert won["saved"] and same(leaves("dp_r1", won["selected_step"]), policy())
+    assert won["saved"] and same(leaves(new, "dp_r1", won["selected_step"]), policy())
     with pytest.raises(ValueError, match="needs select.trials > 0"):
         experiment.main("boxflip", ["--out", str(tmp_path), "select.restarts=2", "select.trials=0"],
                         config_dir=ROOT / "configs" / "gipd")
     with pytest.raises(ValueError, match="select.accept is a success fraction"):
         experiment.main("boxflip", ["--out", str(tmp_path), "select.accept=2"], config_dir=ROOT / "configs" / "gipd")
+    n_runs = len(list((tmp_path / "gipd_boxflip").iterdir()))
+    with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY, "seed=3"],
+                        config_dir=ROOT / "configs" / "gipd")
+    assert len(list((tmp_path / "gipd_boxflip").iterdir())) == n_runs   # no run folder made
 
 
 def test_restart_loop_follows_the_validation_scores(monkeypatch):
