@@ -11,7 +11,7 @@
 Usage: ``python benchmarks/bench_assembly_blocks.py [--quick] [--ampc] [--sections ddvfa,gmm,ampc]
 [--ddvfa-sizes ...] [--gmm-sizes ...] [--gmm-ks ...] [--ampc-worlds ...] [--baseline-max N]``. ``--quick`` runs the
 small sizes (CPU, < 1 min); AMPC is skipped in quick mode unless ``--ampc`` (its XLA compile
-alone takes minutes on a loaded 2-core CPU). Runs unchanged on a GPU.
+takes 10-35 s per size on this 2-core CPU, more while it is loaded). Runs unchanged on a GPU.
 """
 from __future__ import annotations
 
