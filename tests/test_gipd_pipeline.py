@@ -334,6 +334,16 @@ def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp
     assert not kept["saved"] and same(policy(), before)
     won = pipeline.stage_select(ctx, "dp", 1, incumbent=-1)
     assert won["saved"] and same(leaves(new, "dp_r1", won["selected_step"]), policy())
+    # select.trials=0 (the full preset's setting): no selection, the final weights stay, the report says so
+    cfg0 = config_io.merge(ctx.cfg, {"select": {"trials": 0, "restarts": 1}})
+    before = policy()
+    unselected = pipeline.stage_select(pipeline.Context(cfg0, str(new), log=lambda m: None), "dp")
+    assert unselected == {"n": 0, "selected_step": None, "candidates": {}} and same(policy(), before)
+    info = {k: m[k] for k in ("task", "backend", "device", "seed", "train_seed")}
+    report = tmp_path / "report"
+    report.mkdir()
+    md = pipeline.render_report(str(report), cfg0, info, dict(m, select={"dp": unselected}), None)
+    assert "| DP | - | final |" in md
     with pytest.raises(ValueError, match="needs select.trials > 0"):
         experiment.main("boxflip", ["--out", str(tmp_path), "select.restarts=2", "select.trials=0"],
                         config_dir=ROOT / "configs" / "gipd")
