@@ -126,7 +126,7 @@ def bench_gmm(ns, ks, baseline_max):
     return out
 
 
-def bench_ampc(horizons, worlds=(1,)):
+def bench_ampc(horizons, worlds):
     from cmpjax.control import ampc
     from cmpjax.control import ilqr
 
@@ -181,7 +181,7 @@ def main():
     ap.add_argument("--ddvfa-sizes", default=None, help="stream sizes (default 1e3..1e6; quick 1e3,1e4)")
     ap.add_argument("--gmm-sizes", default=None, help="EM sample counts (default 1e4..1e6; quick 1e4)")
     ap.add_argument("--gmm-ks", default=None, help="component counts (default 2,4,8; quick 2,4)")
-    ap.add_argument("--ampc-worlds", default="1", help="AMPC batch sizes (vmapped worlds per solve), e.g. 1,64,1024")
+    ap.add_argument("--ampc-worlds", default=None, help="AMPC batch sizes (vmapped worlds per solve; default 1), e.g. 1,64,1024")
     ap.add_argument("--baseline-max", type=int, default=None,
                     help="largest size that also runs the NumPy / scikit-learn baseline (default 1e5 ART, 1e6 EM)")
     args = ap.parse_args()
