@@ -62,7 +62,7 @@ def physics_steps_per_s(backend, task, B, ticks) -> float:
     tau = backend.observe(worlds).robot.bias
     if backend.is_jax:
         run = jax.jit(lambda w: jax.lax.scan(lambda w, _: (backend.step_control(w, tau), None), w, None,
-                                             length=ticks)[0])
+                                             length=ticks)[0], compiler_options=backend.compiler_options)
         jax.block_until_ready(run(worlds))
         t = time.perf_counter()
         jax.block_until_ready(run(worlds))
@@ -116,6 +116,10 @@ def main():
     ap.add_argument("--mujoco-ticks", type=int, default=None,
                     help="world control ticks per mujoco-backend measurement (default 400000, quick 2000); "
                          "the batch's ticks are cut to fit, never below one policy step")
+    ap.add_argument("--mjx-compiler-options", default="auto", type=lambda v: v if v == "auto" else json.loads(v),
+                    help='XLA options (JSON) for the mjx backend and its rollout, e.g. '
+                         '\'{"xla_disable_hlo_passes": "fusion"}\' or \'{}\' for XLA defaults '
+                         '(default "auto": see MjxBackend; bench_mjx_depth.py)')
     args = ap.parse_args()
     backends = args.backends.split(",") if args.backends else (["mujoco", "mjx"] if default_kind() == "mjx" else ["mujoco"])
     if args.batches:
@@ -139,7 +143,8 @@ def main():
         out["baseline"][name] = dict(what="bare single-thread C mj_step loop", steps_per_s=base)
         runs = [(k, p) for k in backends for p in (args.parallel.split(",") if k == "mujoco" else [None])]
         for kind, parallel in runs:
-            kw = dict(n_threads=args.threads, parallel=parallel) if kind == "mujoco" else {}
+            kw = (dict(n_threads=args.threads, parallel=parallel) if kind == "mujoco"
+                  else dict(compiler_options=args.mjx_compiler_options or None))
             be = make_backend(kind, task, **kw)
             for B in batches:
                 if kind == "mujoco" and B * loop_ticks > mujoco_ticks:
@@ -149,7 +154,7 @@ def main():
                 sps = physics_steps_per_s(be, task, B, max(2, min(phys_ticks, loop)))
                 tps, first, n_ticks = control_ticks_per_s(be, task, B, loop)
                 row = dict(scene=name, backend=kind, parallel=parallel, workers=getattr(be, "n_threads", None),
-                           batch=B, physics_steps_per_s=sps,
+                           compiler_options=getattr(be, "compiler_options", None), batch=B, physics_steps_per_s=sps,
                            control_ticks_per_s=tps, closed_loop_ticks=n_ticks, ratio_physics_vs_baseline=sps / base,
                            closed_loop_first_call_s=first, substeps=task.physics_substeps,
                            control_dt=task.control_dt)

@@ -138,3 +138,36 @@ def test_worker_processes_refuse_stale_worlds_and_report_a_dead_worker(tmp_path)
     finally:
         be.close()
     assert all(p.poll() is not None for p in procs)
+
+
+def test_mjx_backend_functions_with_compiler_options_compose_inside_jit():
+    """JAX refuses ``compiler_options`` on a nested jit; the backend's jitted methods must still work
+    inside a user's (or ``sim.rollout``'s) jit, and at top level with the options."""
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, _jit
+    f = _jit(lambda x: jnp.sin(x) * 2.0, DEEP_TREE_OPTIONS)
+    x = jnp.linspace(0.0, 1.0, 4)
+    np.testing.assert_allclose(f(x), 2.0 * np.sin(np.asarray(x)), rtol=1e-6)
+    outer = jax.jit(lambda y: f(y) + 1.0, compiler_options=DEEP_TREE_OPTIONS)
+    np.testing.assert_allclose(outer(x), 2.0 * np.sin(np.asarray(x)) + 1.0, rtol=1e-6)
+    with pytest.raises(ValueError, match="compiler_options"):
+        plain = jax.jit(lambda y: jnp.sin(y), compiler_options=DEEP_TREE_OPTIONS)
+        jax.jit(lambda y: plain(y))(x)
+
+
+def test_auto_compiler_options_turn_fusion_off_for_deep_trees_on_cpu_only():
+    import mujoco
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, MjxBackend, auto_compiler_options, tree_depth
+    from cmpjax.sim.tasks import get_task
+    fr3 = get_task("boxflip_fr3").build_spec().compile()
+    # world > fr3_link0 > fr3_link1 .. fr3_link7 > fr3_tool
+    assert tree_depth(fr3) == 9
+    chain = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><joint/><geom size='.1'/><body><joint/><geom size='.1'/></body></body>"
+        "</worldbody></mujoco>")
+    assert tree_depth(chain) == 2
+    assert auto_compiler_options(fr3, "cpu") == DEEP_TREE_OPTIONS
+    assert auto_compiler_options(fr3, "gpu") is None
+    assert auto_compiler_options(TASK.build_spec().compile(), "cpu") is None
+    with pytest.raises(ValueError, match="compiler_options"):
+        make_backend("mjx", TASK, compiler_options="fast")
+    assert isinstance(make_backend("mjx", TASK), MjxBackend)

@@ -152,3 +152,26 @@ def test_fr3_expert_flips_and_do_nothing_fails():
     idle = experts.run(FR3_TASK, "nominal", phys, experts.Hold())
     assert not np.asarray(idle.success).any()
     assert float(np.abs(np.asarray(idle.log.events.progress)).max()) < 0.05     # the box stays down
+
+
+@pytest.mark.slow
+def test_fr3_backend_parity_through_first_contact():
+    """FR3 expert, 1.2 s (contact from ~0.95 s): float32 MJX vs float64 C MuJoCo, ~6 min on 2 cores.
+    On CPU the mjx backend's default ("auto") turns XLA's fusion off for this depth-9 tree
+    (``sim.backends.mjx.DEEP_TREE_OPTIONS``, benchmarks/bench_mjx_depth.py). Finger-box force within
+    10%; the box-step (box-box) contact force differed by 18% in the last ticks (MJX and C place
+    box-box contact points differently), so that pair gets 25%."""
+    from cmpjax.sim.backends import make_backend
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
+    phys = FR3_TASK.sample_physics(jax.random.PRNGKey(0), 2)
+    ctrl = experts.get_expert(FR3_TASK)
+    ref = experts.run(FR3_TASK, "nominal", phys, ctrl, duration_s=1.2)
+    be = make_backend("mjx", FR3_TASK)
+    assert be.compiler_options == DEEP_TREE_OPTIONS
+    res = experts.run(FR3_TASK, "nominal", phys, ctrl, duration_s=1.2, backend=be)
+    assert not np.asarray(res.failed).any() and not np.asarray(ref.failed).any()
+    assert np.all(np.asarray(ref.log.contact_force)[:, -1, 0] > 0.5)        # contact reached
+    np.testing.assert_allclose(res.log.tcp_pos, ref.log.tcp_pos, atol=1e-3)
+    f, f_ref = np.asarray(res.log.contact_force[:, -10:]), np.asarray(ref.log.contact_force[:, -10:])
+    np.testing.assert_allclose(f[..., 0], f_ref[..., 0], rtol=0.1, atol=0.5)
+    np.testing.assert_allclose(f[..., 1], f_ref[..., 1], rtol=0.25, atol=0.5)

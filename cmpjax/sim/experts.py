@@ -318,13 +318,17 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
       task: a Task.  condition: its condition.  physics: PhysicsParams (leading B).
       controller: ``step(state, obs, wrench) -> (state, ImpedanceRef)``; its batched initial state
         is ``state0`` if given, else ``vmap(controller.init)`` of the initial observation.
-      backend: ``sim.backends.make_backend`` kind.  key: PRNG key (default 0).
+      backend: ``sim.backends.make_backend`` kind, or a backend built for ``task``/``condition``
+        (e.g. an ``mjx`` backend with ``compiler_options``).  key: PRNG key (default 0).
       duration_s: default ``task.max_time_s``.
 
     Returns:
       rollout.RolloutResult (log with leading (B, T) at the control rate).
     """
-    be = backends.make_backend(backend, task, condition, **({} if n_threads is None else {"n_threads": n_threads}))
+    if isinstance(backend, str):
+        be = backends.make_backend(backend, task, condition, **({} if n_threads is None else {"n_threads": n_threads}))
+    else:
+        be = backend
     B = physics.qpos0.shape[0]
     if state0 is None:
         obs0 = be.observe(be.reset(physics))

@@ -313,7 +313,6 @@ def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, 
         carry, plan = batch_policy(carry, obs, p, hp)
         return jax.lax.scan(lambda s, g: group(s, g, p, plan, physics, hp), (worlds, carry, obs), jnp.arange(groups))
 
-    @jax.jit
     def run(worlds, physics, hp):
         obs = backend.observe(worlds)
         state = (worlds, fns["init_carry"](obs, hp), obs)
@@ -324,5 +323,7 @@ def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, 
             lambda x: jnp.moveaxis(x.reshape((n_policy * groups,) + x.shape[2:]), 0, 1), entries)
         return fns["finish"](RolloutLog(**entries), obs, carry, backend.status(worlds))
 
+    # The backend's XLA options (e.g. mjx's) cover the whole rollout: its step is inlined here.
+    run = jax.jit(run, compiler_options=getattr(backend, "compiler_options", None))
     fns["runs"][run_key] = (backend, run)
     return run(worlds, physics, hp)

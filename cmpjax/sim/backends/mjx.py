@@ -29,6 +29,48 @@ from cmpjax.sim.sharding import constrain_worlds
 from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsParams, SimObs, WorldStatus
 
 
+# XLA options that switch its fusion passes off ("fusion" on CPU, "priority-fusion" on GPU). MJX
+# builds each kinematic-tree level's pose from its parent's; fused, those shared values are
+# re-evaluated per use, so compile and run time grow exponentially with tree depth (the depth-9 FR3
+# scene: ~140 s compile and 0.19 s a control tick for 2 worlds on a 2-core CPU, against 0.075 s
+# unfused; numbers from benchmarks/bench_mjx_depth.py). Pass as ``compiler_options``.
+DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
+# From this kinematic-tree depth on, ``compiler_options="auto"`` uses DEEP_TREE_OPTIONS on CPU (a
+# 7-hinge chain's mjx.step: 0.019 s fused, 0.0071 s unfused; at depth 6 the two are even, and the
+# depth-2 tool BoxFlip scene is 3x slower unfused). On GPU "auto" keeps XLA's defaults.
+DEEP_TREE_DEPTH = 7
+
+
+def tree_depth(model: mujoco.MjModel) -> int:
+    """Depth of the body tree (world = 0; a body's depth is its parent's + 1)."""
+    depth = [0] * model.nbody
+    for b in range(1, model.nbody):
+        depth[b] = depth[int(model.body_parentid[b])] + 1
+    return max(depth)
+
+
+def auto_compiler_options(model: mujoco.MjModel, platform: str) -> dict | None:
+    """``DEEP_TREE_OPTIONS`` for a CPU model at least ``DEEP_TREE_DEPTH`` deep, else ``None``."""
+    return DEEP_TREE_OPTIONS if platform == "cpu" and tree_depth(model) >= DEEP_TREE_DEPTH else None
+
+
+def _jit(fn, compiler_options: dict | None):
+    """``jax.jit(fn, compiler_options=...)`` for top-level calls. Called on traced arguments (inside
+    an outer ``jit``, where JAX refuses nested compiler options), the plain ``jax.jit(fn)``: the
+    outer jit's options then apply (``sim.rollout`` passes the backend's)."""
+    top = jax.jit(fn, compiler_options=compiler_options)
+    if not compiler_options:
+        return top
+    nested = jax.jit(fn)
+
+    @functools.wraps(fn)
+    def call(*args):
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(args))
+        return (nested if traced else top)(*args)
+
+    return call
+
+
 @struct.dataclass
 class JaxWorlds:
     """Batch of MJX worlds (a pytree): ``data`` batched ``mjx.Data``; ``varying`` per-world model
@@ -50,8 +92,10 @@ class MjxBackend:
     Args:
       scene: backends.common.Scene.  max_qvel: divergence bound on ``|qvel|``.
       device: JAX device for the model (default: the default device).
-      compiler_options: passed to ``jax.jit`` of reset/step/observe, e.g.
-        ``{"xla_backend_optimization_level": 0}`` cuts CPU compile time ~30% (tests).
+      compiler_options: XLA options for ``jax.jit`` of reset/step/observe and of a scanned
+        ``sim.rollout`` on this backend, e.g. ``{"xla_backend_optimization_level": 0}`` cuts CPU
+        compile time ~30% (tests); ``"auto"`` (default): ``auto_compiler_options`` (fusion off
+        for deep trees such as the FR3 on CPU); ``None``: XLA's defaults.
       mesh: optional ``jax.sharding.Mesh`` with the axis ``"worlds"``: the world batch (which must
         divide over its devices) is sharded over it; the model is replicated.
     """
@@ -59,8 +103,8 @@ class MjxBackend:
     name = "mjx"
     is_jax = True
 
-    def __init__(self, scene: Scene, max_qvel: float = 1e3, device=None, compiler_options: dict | None = None,
-                 mesh=None):
+    def __init__(self, scene: Scene, max_qvel: float = 1e3, device=None,
+                 compiler_options: dict | str | None = "auto", mesh=None):
         self.scene = scene
         self.model = scene.model
         self.index = scene.index
@@ -68,6 +112,11 @@ class MjxBackend:
         self.max_qvel = float(max_qvel)
         self.device = device or jax.devices()[0]
         self.mesh = mesh
+        if isinstance(compiler_options, str):
+            if compiler_options != "auto":
+                raise ValueError(f"compiler_options must be a dict, None or 'auto', got {compiler_options!r}")
+            compiler_options = auto_compiler_options(self.model, self.device.platform)
+        self.compiler_options = compiler_options
         self.mx = mjx.put_model(self.model, device=self.device)
         self._elliptic = bool(self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)
         if self._elliptic and mjx.make_data(self.mx)._impl.ncon == 0:
@@ -76,10 +125,9 @@ class MjxBackend:
             pyramidal = copy.deepcopy(self.model)
             pyramidal.opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
             self.mx = mjx.put_model(pyramidal, device=self.device)
-        jit = functools.partial(jax.jit, compiler_options=compiler_options)
-        self.reset = jit(self._reset)
-        self.step_control = jit(self._step_control)
-        self.observe = jit(self._observe)
+        self.reset = _jit(self._reset, compiler_options)
+        self.step_control = _jit(self._step_control, compiler_options)
+        self.observe = _jit(self._observe, compiler_options)
 
     def _m(self, varying):
         return self.mx.replace(**varying) if varying else self.mx
