@@ -1,7 +1,8 @@
 """MJX step time against kinematic-tree depth, with and without XLA's fusion passes.
 
-Why: an FR3 scene (tree depth 9: world > link0 > link1..7 > tool) steps ~200x slower than the
-floating-tool scene on CPU MJX, and ``mjx.kinematics`` is where the time goes. Each tree level's
+Why: an FR3 scene (tree depth 9: world > link0 > link1..7 > tool) steps ~28x slower than the
+floating-tool scene (depth 2) on CPU MJX over 2 worlds, ~200x unbatched, and ``mjx.kinematics`` is
+where the time goes. Each tree level's
 body pose is built from its parent's pose; XLA's fusion inlines each level into the next and
 re-evaluates the shared parent values once per use, so the work grows exponentially with depth.
 

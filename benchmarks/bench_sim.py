@@ -104,6 +104,19 @@ def control_ticks_per_s(backend, task, B, ticks) -> tuple[float, float, int]:
     return B * n_ticks / (time.perf_counter() - t), first, n_ticks
 
 
+def _mjx_options(value: str):
+    """``--mjx-compiler-options``: "auto", "unfused" (resolved when the mjx backend is built, so a
+    mujoco-only run never imports MJX) or a JSON dict."""
+    return value if value in ("auto", "unfused") else json.loads(value)
+
+
+def _mjx_backend_options(value):
+    if value == "unfused":
+        from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
+        return DEEP_TREE_OPTIONS
+    return value or None
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="small CPU run (< 1 min)")
@@ -116,10 +129,10 @@ def main():
     ap.add_argument("--mujoco-ticks", type=int, default=None,
                     help="world control ticks per mujoco-backend measurement (default 400000, quick 2000); "
                          "the batch's ticks are cut to fit, never below one policy step")
-    ap.add_argument("--mjx-compiler-options", default="auto", type=lambda v: v if v == "auto" else json.loads(v),
-                    help='XLA options (JSON) for the mjx backend and its rollout, e.g. '
-                         '\'{"xla_disable_hlo_passes": "fusion"}\' or \'{}\' for XLA defaults '
-                         '(default "auto": see MjxBackend; bench_mjx_depth.py)')
+    ap.add_argument("--mjx-compiler-options", default="auto", type=_mjx_options,
+                    help='XLA options for the mjx backend and its rollout: "auto" (default, see '
+                         'MjxBackend), "unfused" (DEEP_TREE_OPTIONS, see bench_mjx_depth.py), or JSON, '
+                         'e.g. \'{}\' for XLA defaults')
     args = ap.parse_args()
     backends = args.backends.split(",") if args.backends else (["mujoco", "mjx"] if default_kind() == "mjx" else ["mujoco"])
     if args.batches:
@@ -144,7 +157,7 @@ def main():
         runs = [(k, p) for k in backends for p in (args.parallel.split(",") if k == "mujoco" else [None])]
         for kind, parallel in runs:
             kw = (dict(n_threads=args.threads, parallel=parallel) if kind == "mujoco"
-                  else dict(compiler_options=args.mjx_compiler_options or None))
+                  else dict(compiler_options=_mjx_backend_options(args.mjx_compiler_options)))
             be = make_backend(kind, task, **kw)
             for B in batches:
                 if kind == "mujoco" and B * loop_ticks > mujoco_ticks:

@@ -19,8 +19,7 @@ common="--threads $(nproc) --mujoco-ticks 3000 --scenes fr3_boxflip --batches 10
 timeout "${2:-240}" python benchmarks/bench_sim.py $common --backends mjx,mujoco --parallel process \
   > "$out/fr3.json" 2> "$out/fr3.log"
 timeout "${3:-150}" python benchmarks/bench_sim.py $common --backends mjx \
-  --mjx-compiler-options '{"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}' \
-  > "$out/fr3_unfused.json" 2> "$out/fr3_unfused.log"
+  --mjx-compiler-options unfused > "$out/fr3_unfused.json" 2> "$out/fr3_unfused.log"
 timeout "${4:-150}" python benchmarks/bench_mjx_depth.py --depths 4,9 --batch 1024 --timeout 35 \
   > "$out/depth.json" 2> "$out/depth.log"
 grep -h '"scene"\|"case"' "$out"/*.log | cut -c1-300

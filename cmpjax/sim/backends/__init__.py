@@ -24,8 +24,8 @@ def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
     Args:
       kind: ``"mujoco"``, ``"mjx"`` or ``"auto"``.
       kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``; mjx: ``max_qvel``, ``device``,
-        ``compiler_options``,
-        ``mesh`` to shard the world batch over devices, see ``cmpjax.sim.sharding``).
+        ``compiler_options``, ``mesh`` to shard the world batch over devices, see
+        ``cmpjax.sim.sharding``).
     """
     from cmpjax.sim.backends.common import Scene, scene_from_task
     scene = task if isinstance(task, Scene) else scene_from_task(task, condition)

@@ -32,8 +32,8 @@ from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsPara
 # XLA options that switch its fusion passes off ("fusion" on CPU, "priority-fusion" on GPU). MJX
 # builds each kinematic-tree level's pose from its parent's; fused, those shared values are
 # re-evaluated per use, so compile and run time grow exponentially with tree depth (the depth-9 FR3
-# scene: ~140 s compile and 0.19 s a control tick for 2 worlds on a 2-core CPU, against 0.075 s
-# unfused; numbers from benchmarks/bench_mjx_depth.py). Pass as ``compiler_options``.
+# BoxFlip scene's mjx.step over 2 worlds on a 2-core CPU: 0.069 s fused, 0.022 s unfused;
+# benchmarks/bench_mjx_depth.py). Pass as ``compiler_options``.
 DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
 # From this kinematic-tree depth on, ``compiler_options="auto"`` uses DEEP_TREE_OPTIONS on CPU (a
 # 7-hinge chain's mjx.step: 0.019 s fused, 0.0071 s unfused; at depth 6 the two are even, and the
