@@ -8,9 +8,10 @@ re-evaluates the shared parent values once per use, so the work grows exponentia
 
 Cases (each in a fresh subprocess under ``--timeout`` seconds, so one blow-up does not stop the
 rest): a plain chain of ``n`` hinge bodies (``mjx.kinematics`` only, and a full ``mjx.step``) and
-the tasks' BoxFlip scenes (``mjx.step``), vmapped over ``--batch`` worlds, for each XLA
-option set in ``--options``. Prints one JSON row per case (stderr, as they finish) and a summary
-(stdout).
+the tasks' BoxFlip scenes (``mjx.step``), vmapped over ``--batch`` worlds, for each mode in
+``--options``: ``default`` (XLA's), ``no_fusion`` (``DEEP_TREE_OPTIONS``) and ``barriers``
+(``tree_level_barriers``: an optimization barrier per tree level, fusion on). Prints one JSON row
+per case (stderr, as they finish) and a summary (stdout).
 
     python benchmarks/bench_mjx_depth.py --depths 4,7,9 --batch 1   # CPU, a few minutes
     python benchmarks/bench_mjx_depth.py --batch 1024               # GPU
@@ -24,9 +25,9 @@ import subprocess
 import sys
 import time
 
-from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, tree_depth
+from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, tree_depth, tree_level_barriers
 
-OPTION_SETS = {"default": {}, "no_fusion": DEEP_TREE_OPTIONS}
+OPTION_SETS = {"default": ({}, False), "no_fusion": (DEEP_TREE_OPTIONS, False), "barriers": ({}, True)}
 
 
 def chain_xml(n: int) -> str:
@@ -54,10 +55,16 @@ def run_case(case: str, fn: str, opts: str, batch: int, reps: int) -> dict:
     mx = mjx.put_model(m)
     d = mjx.make_data(mx)
     f = {"kinematics": smooth.kinematics, "step": mjx.step}[fn]
-    batched = jax.vmap(lambda dd: f(mx, dd))
+    compiler_options, barriers = OPTION_SETS[opts]
+
+    def one(dd):
+        with tree_level_barriers(barriers):
+            return f(mx, dd)
+
+    batched = jax.vmap(one)
     dB = jax.tree_util.tree_map(lambda a: jax.numpy.broadcast_to(a, (batch,) + a.shape), d)
     t = time.perf_counter()
-    comp = jax.jit(batched, compiler_options=OPTION_SETS[opts]).lower(dB).compile()
+    comp = jax.jit(batched, compiler_options=compiler_options).lower(dB).compile()
     compile_s = time.perf_counter() - t
     jax.block_until_ready(comp(dB))
     t = time.perf_counter()

@@ -105,9 +105,17 @@ def control_ticks_per_s(backend, task, B, ticks) -> tuple[float, float, int]:
 
 
 def _mjx_options(value: str):
-    """``--mjx-compiler-options``: "auto", "unfused" (resolved when the mjx backend is built, so a
+    """``--mjx-compiler-options``: "unfused" (resolved when the mjx backend is built, so a
     mujoco-only run never imports MJX) or a JSON dict."""
-    return value if value in ("auto", "unfused") else json.loads(value)
+    return value if value == "unfused" else json.loads(value)
+
+
+def _barriers(value: str):
+    """``--mjx-level-barriers``: "auto", "on" or "off"."""
+    choices = {"auto": "auto", "on": True, "off": False}
+    if value not in choices:
+        raise argparse.ArgumentTypeError(f"must be one of {sorted(choices)}, got {value!r}")
+    return choices[value]
 
 
 def _mjx_backend_options(value):
@@ -129,10 +137,11 @@ def main():
     ap.add_argument("--mujoco-ticks", type=int, default=None,
                     help="world control ticks per mujoco-backend measurement (default 400000, quick 2000); "
                          "the batch's ticks are cut to fit, never below one policy step")
-    ap.add_argument("--mjx-compiler-options", default="auto", type=_mjx_options,
-                    help='XLA options for the mjx backend and its rollout: "auto" (default, see '
-                         'MjxBackend), "unfused" (DEEP_TREE_OPTIONS, see bench_mjx_depth.py), or JSON, '
-                         'e.g. \'{}\' for XLA defaults')
+    ap.add_argument("--mjx-compiler-options", default="{}", type=_mjx_options,
+                    help='XLA options for the mjx backend and its rollout: JSON (default \'{}\', XLA\'s '
+                         'defaults) or "unfused" (DEEP_TREE_OPTIONS, see bench_mjx_depth.py)')
+    ap.add_argument("--mjx-level-barriers", default="auto", type=_barriers,
+                    help='the mjx backend\'s level_barriers: auto (default: on for deep trees), on, off')
     args = ap.parse_args()
     backends = args.backends.split(",") if args.backends else (["mujoco", "mjx"] if default_kind() == "mjx" else ["mujoco"])
     if args.batches:
@@ -157,7 +166,8 @@ def main():
         runs = [(k, p) for k in backends for p in (args.parallel.split(",") if k == "mujoco" else [None])]
         for kind, parallel in runs:
             kw = (dict(n_threads=args.threads, parallel=parallel) if kind == "mujoco"
-                  else dict(compiler_options=_mjx_backend_options(args.mjx_compiler_options)))
+                  else dict(compiler_options=_mjx_backend_options(args.mjx_compiler_options),
+                            level_barriers=args.mjx_level_barriers))
             be = make_backend(kind, task, **kw)
             for B in batches:
                 if kind == "mujoco" and B * loop_ticks > mujoco_ticks:
@@ -167,7 +177,8 @@ def main():
                 sps = physics_steps_per_s(be, task, B, max(2, min(phys_ticks, loop)))
                 tps, first, n_ticks = control_ticks_per_s(be, task, B, loop)
                 row = dict(scene=name, backend=kind, parallel=parallel, workers=getattr(be, "n_threads", None),
-                           compiler_options=getattr(be, "compiler_options", None), batch=B, physics_steps_per_s=sps,
+                           compiler_options=getattr(be, "compiler_options", None),
+                           level_barriers=getattr(be, "level_barriers", None), batch=B, physics_steps_per_s=sps,
                            control_ticks_per_s=tps, closed_loop_ticks=n_ticks, ratio_physics_vs_baseline=sps / base,
                            closed_loop_first_call_s=first, substeps=task.physics_substeps,
                            control_dt=task.control_dt)

@@ -154,20 +154,61 @@ def test_mjx_backend_functions_with_compiler_options_compose_inside_jit():
         jax.jit(lambda y: plain(y))(x)
 
 
-def test_auto_compiler_options_turn_fusion_off_for_deep_trees_on_cpu_only():
+def test_level_barriers_are_automatic_for_deep_trees_and_reach_the_compiled_step():
     import mujoco
-    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, MjxBackend, auto_compiler_options, tree_depth
+    from cmpjax.sim.backends.mjx import MjxBackend, tree_depth
     from cmpjax.sim.tasks import get_task
-    fr3 = get_task("boxflip_fr3").build_spec().compile()
+    fr3_task = get_task("boxflip_fr3")
+    fr3 = fr3_task.build_spec().compile()
     # world > fr3_link0 > fr3_link1 .. fr3_link7 > fr3_tool
     assert tree_depth(fr3) == 9
     chain = mujoco.MjModel.from_xml_string(
         "<mujoco><worldbody><body><joint/><geom size='.1'/><body><joint/><geom size='.1'/></body></body>"
         "</worldbody></mujoco>")
     assert tree_depth(chain) == 2
-    assert auto_compiler_options(fr3, "cpu") == DEEP_TREE_OPTIONS
-    assert auto_compiler_options(fr3, "gpu") is None
-    assert auto_compiler_options(TASK.build_spec().compile(), "cpu") is None
+    fr3_be, tool_be = make_backend("mjx", fr3_task), make_backend("mjx", TASK)
+    assert isinstance(tool_be, MjxBackend)
+    assert fr3_be.level_barriers and not tool_be.level_barriers
+    assert fr3_be.compiler_options is None
+    worlds = tool_be.reset(TASK.sample_physics(jax.random.PRNGKey(0), 1))
+    ctrl = jnp.zeros((1, len(tool_be.index.arm_act)))
+    hlo = lambda be: jax.jit(be.step_control).lower(worlds, ctrl).as_text()
+    assert "optimization_barrier" not in hlo(tool_be)
+    assert "optimization_barrier" in hlo(make_backend("mjx", TASK, level_barriers=True))
     with pytest.raises(ValueError, match="compiler_options"):
         make_backend("mjx", TASK, compiler_options="fast")
-    assert isinstance(make_backend("mjx", TASK), MjxBackend)
+    with pytest.raises(ValueError, match="level_barriers"):
+        make_backend("mjx", TASK, level_barriers="maybe")
+
+
+def test_tree_level_barriers_keep_mjx_kinematics_and_its_gradient():
+    """A 6-hinge chain under ``tree_level_barriers``: body positions equal C MuJoCo's
+    ``mj_kinematics``, the tip's gradient equals central differences of C MuJoCo; outside the
+    context the traced graph has no barrier."""
+    import mujoco
+    from mujoco import mjx
+    from cmpjax.sim.backends.mjx import tree_level_barriers
+    bodies = "".join('<body pos="0 0 .1"><joint type="hinge" axis="0 1 0"/><geom size=".02"/>' for _ in range(6))
+    m = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{bodies}{'</body>' * 6}</worldbody></mujoco>")
+    mx = mjx.put_model(m)
+    dx = mjx.make_data(mx)
+    q = np.linspace(0.1, 0.6, 6)
+
+    def tip_x(qq, barriers=True):
+        with tree_level_barriers(barriers):
+            return mjx.kinematics(mx, dx.replace(qpos=qq)).xpos[-1, 0]
+
+    def c_xpos(qq):
+        d = mujoco.MjData(m)
+        d.qpos[:] = qq
+        mujoco.mj_kinematics(m, d)
+        return d.xpos.copy()
+
+    with tree_level_barriers():
+        xpos = jax.jit(lambda qq: mjx.kinematics(mx, dx.replace(qpos=qq)).xpos)(jnp.asarray(q))
+    np.testing.assert_allclose(xpos, c_xpos(q), atol=1e-5)
+    eps = 1e-5
+    fd = [(c_xpos(q + eps * e)[-1, 0] - c_xpos(q - eps * e)[-1, 0]) / (2 * eps) for e in np.eye(6)]
+    np.testing.assert_allclose(jax.grad(tip_x)(jnp.asarray(q)), fd, atol=1e-4)
+    assert "optimization_barrier" in jax.jit(tip_x).lower(jnp.asarray(q)).as_text()
+    assert "optimization_barrier" not in jax.jit(lambda qq: tip_x(qq, False)).lower(jnp.asarray(q)).as_text()

@@ -157,17 +157,16 @@ def test_fr3_expert_flips_and_do_nothing_fails():
 @pytest.mark.slow
 def test_fr3_backend_parity_through_first_contact():
     """FR3 expert, 1.2 s (contact from ~0.95 s): float32 MJX vs float64 C MuJoCo, ~6 min on 2 cores.
-    On CPU the mjx backend's default ("auto") turns XLA's fusion off for this depth-9 tree
-    (``sim.backends.mjx.DEEP_TREE_OPTIONS``, benchmarks/bench_mjx_depth.py). Finger-box force within
-    10%; the box-step (box-box) contact force differed by 18% in the last ticks (MJX and C place
+    The mjx backend's default (``level_barriers="auto"``) puts an optimization barrier between the
+    levels of this depth-9 tree (``sim.backends.mjx``, benchmarks/bench_mjx_depth.py). Finger-box
+    force within 10%; the box-step (box-box) contact force differed by 18% in the last ticks (MJX and C place
     box-box contact points differently), so that pair gets 25%."""
     from cmpjax.sim.backends import make_backend
-    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
     phys = FR3_TASK.sample_physics(jax.random.PRNGKey(0), 2)
     ctrl = experts.get_expert(FR3_TASK)
     ref = experts.run(FR3_TASK, "nominal", phys, ctrl, duration_s=1.2)
     be = make_backend("mjx", FR3_TASK)
-    assert be.compiler_options == DEEP_TREE_OPTIONS
+    assert be.level_barriers and be.compiler_options is None
     res = experts.run(FR3_TASK, "nominal", phys, ctrl, duration_s=1.2, backend=be)
     assert not np.asarray(res.failed).any() and not np.asarray(ref.failed).any()
     assert np.all(np.asarray(ref.log.contact_force)[:, -1, 0] > 0.5)        # contact reached

@@ -24,7 +24,7 @@ def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
     Args:
       kind: ``"mujoco"``, ``"mjx"`` or ``"auto"``.
       kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``; mjx: ``max_qvel``, ``device``,
-        ``compiler_options``, ``mesh`` to shard the world batch over devices, see
+        ``compiler_options``, ``level_barriers``, ``mesh`` to shard the world batch over devices, see
         ``cmpjax.sim.sharding``).
     """
     from cmpjax.sim.backends.common import Scene, scene_from_task

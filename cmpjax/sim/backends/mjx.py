@@ -13,8 +13,10 @@ world batch on the mesh (``NamedSharding`` on the world axis): the same jitted r
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +24,7 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
+from mujoco.mjx._src import scan as mjx_scan
 
 from cmpjax.sim.backends.common import Scene, build_obs
 from cmpjax.sim.backends.mujoco_worlds import normal_force_rows
@@ -29,16 +32,57 @@ from cmpjax.sim.sharding import constrain_worlds
 from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsParams, SimObs, WorldStatus
 
 
-# XLA options that switch its fusion passes off ("fusion" on CPU, "priority-fusion" on GPU). MJX
-# builds each kinematic-tree level's pose from its parent's; fused, those shared values are
-# re-evaluated per use, so compile and run time grow exponentially with tree depth (the depth-9 FR3
-# BoxFlip scene's mjx.step over 2 worlds on a 2-core CPU: 0.069 s fused, 0.022 s unfused;
-# benchmarks/bench_mjx_depth.py). Pass as ``compiler_options``.
+# Why deep trees are slow on MJX: MJX builds each kinematic-tree level's pose from its parent's,
+# one ``vmap`` per level (``mujoco.mjx._src.scan``). XLA's fusion inlines the levels into each other
+# and re-evaluates the shared parent values once per use, so compile and run time grow exponentially
+# with tree depth (benchmarks/bench_mjx_depth.py). Two remedies, both measured on a 2-core CPU, 2
+# worlds, seconds per ``mjx.step`` of the depth-9 FR3 BoxFlip scene (0.069 s with XLA's defaults):
+#  - level barriers (``level_barriers``): an ``optimization_barrier`` on each level's output, so
+#    XLA fuses within a level but not across levels: 0.0092 s (7.5x); the backend's default for
+#    trees of DEEP_TREE_DEPTH or more;
+#  - DEEP_TREE_OPTIONS, XLA's fusion passes off everywhere ("fusion" on CPU, "priority-fusion" on
+#    GPU): 0.018-0.022 s; pass as ``compiler_options``.
 DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
-# From this kinematic-tree depth on, ``compiler_options="auto"`` uses DEEP_TREE_OPTIONS on CPU (a
-# 7-hinge chain's mjx.step: 0.019 s fused, 0.0071 s unfused; at depth 6 the two are even, and the
-# depth-2 tool BoxFlip scene is 3x slower unfused). On GPU "auto" keeps XLA's defaults.
+# From this depth on, ``level_barriers="auto"`` turns the barriers on (a 7-hinge chain's mjx.step:
+# 0.019 s fused, 0.0071 s unfused, even at depth 6; the depth-2 tool BoxFlip step is 0.0026 s
+# fused and 0.0037 s with barriers, so shallow trees keep XLA's full fusion).
 DEEP_TREE_DEPTH = 7
+
+_barrier_state = threading.local()
+_nvmap_without_barrier = None
+
+
+def _nvmap_with_level_barrier(f, *args):
+    """``scan._nvmap`` (one tree level's vmap) with its output behind an optimization barrier while
+    ``tree_level_barriers()`` is active in this thread."""
+    y = _nvmap_without_barrier(f, *args)
+    if y is not None and getattr(_barrier_state, "depth", 0):
+        y = jax.lax.optimization_barrier(y)
+    return y
+
+
+@contextlib.contextmanager
+def tree_level_barriers(enabled: bool = True):
+    """While tracing inside this context, every MJX tree-level (and flat-scan group) result passes
+    through ``jax.lax.optimization_barrier``: values are unchanged, gradients too, but XLA cannot
+    fuse one level into the next (see DEEP_TREE_DEPTH). Thread-local; nests.
+
+    Raises RuntimeError if this MJX has no ``scan._nvmap`` (the per-level vmap it wraps)."""
+    global _nvmap_without_barrier
+    if not enabled:
+        yield
+        return
+    if _nvmap_without_barrier is None:
+        if not callable(getattr(mjx_scan, "_nvmap", None)):
+            raise RuntimeError(f"tree_level_barriers: mujoco.mjx {mujoco.__version__} has no scan._nvmap to wrap; "
+                               "pass level_barriers=False (or compiler_options=DEEP_TREE_OPTIONS)")
+        _nvmap_without_barrier = mjx_scan._nvmap
+        mjx_scan._nvmap = _nvmap_with_level_barrier
+    _barrier_state.depth = getattr(_barrier_state, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _barrier_state.depth -= 1
 
 
 def tree_depth(model: mujoco.MjModel) -> int:
@@ -49,15 +93,24 @@ def tree_depth(model: mujoco.MjModel) -> int:
     return max(depth)
 
 
-def auto_compiler_options(model: mujoco.MjModel, platform: str) -> dict | None:
-    """``DEEP_TREE_OPTIONS`` for a CPU model at least ``DEEP_TREE_DEPTH`` deep, else ``None``."""
-    return DEEP_TREE_OPTIONS if platform == "cpu" and tree_depth(model) >= DEEP_TREE_DEPTH else None
+def auto_level_barriers(model: mujoco.MjModel) -> bool:
+    """``level_barriers="auto"``: on for trees at least ``DEEP_TREE_DEPTH`` deep (FR3: 9)."""
+    return tree_depth(model) >= DEEP_TREE_DEPTH
 
 
-def _jit(fn, compiler_options: dict | None):
-    """``jax.jit(fn, compiler_options=...)`` for top-level calls. Called on traced arguments (inside
-    an outer ``jit``, where JAX refuses nested compiler options), the plain ``jax.jit(fn)``: the
-    outer jit's options then apply (``sim.rollout`` passes the backend's)."""
+def _jit(fn, compiler_options: dict | None, barriers: bool = False):
+    """``jax.jit(fn, compiler_options=...)`` for top-level calls, traced under
+    ``tree_level_barriers(barriers)``. Called on traced arguments (inside an outer ``jit``, where JAX
+    refuses nested compiler options), the plain ``jax.jit(fn)``: the outer jit's options then apply
+    (``sim.rollout`` passes the backend's); the barriers go with ``fn`` either way."""
+    if barriers:
+        inner = fn
+
+        @functools.wraps(inner)
+        def fn(*args):
+            with tree_level_barriers():
+                return inner(*args)
+
     top = jax.jit(fn, compiler_options=compiler_options)
     if not compiler_options:
         return top
@@ -94,8 +147,9 @@ class MjxBackend:
       device: JAX device for the model (default: the default device).
       compiler_options: XLA options for ``jax.jit`` of reset/step/observe and of a scanned
         ``sim.rollout`` on this backend, e.g. ``{"xla_backend_optimization_level": 0}`` cuts CPU
-        compile time ~30% (tests); ``"auto"`` (default): ``auto_compiler_options`` (fusion off
-        for deep trees such as the FR3 on CPU); ``None``: XLA's defaults.
+        compile time ~30% (tests), ``DEEP_TREE_OPTIONS`` switches fusion off; ``None``: XLA's defaults.
+      level_barriers: trace MJX under ``tree_level_barriers()`` (no fusion across tree levels);
+        ``"auto"`` (default): ``auto_level_barriers`` (on for deep trees such as the FR3's).
       mesh: optional ``jax.sharding.Mesh`` with the axis ``"worlds"``: the world batch (which must
         divide over its devices) is sharded over it; the model is replicated.
     """
@@ -104,7 +158,7 @@ class MjxBackend:
     is_jax = True
 
     def __init__(self, scene: Scene, max_qvel: float = 1e3, device=None,
-                 compiler_options: dict | str | None = "auto", mesh=None):
+                 compiler_options: dict | None = None, level_barriers: bool | str = "auto", mesh=None):
         self.scene = scene
         self.model = scene.model
         self.index = scene.index
@@ -112,11 +166,14 @@ class MjxBackend:
         self.max_qvel = float(max_qvel)
         self.device = device or jax.devices()[0]
         self.mesh = mesh
-        if isinstance(compiler_options, str):
-            if compiler_options != "auto":
-                raise ValueError(f"compiler_options must be a dict, None or 'auto', got {compiler_options!r}")
-            compiler_options = auto_compiler_options(self.model, self.device.platform)
+        if compiler_options is not None and not isinstance(compiler_options, dict):
+            raise ValueError(f"compiler_options must be a dict of XLA options or None, got {compiler_options!r}")
+        if level_barriers == "auto":
+            level_barriers = auto_level_barriers(self.model)
+        elif not isinstance(level_barriers, bool):
+            raise ValueError(f"level_barriers must be True, False or 'auto', got {level_barriers!r}")
         self.compiler_options = compiler_options
+        self.level_barriers = level_barriers
         self.mx = mjx.put_model(self.model, device=self.device)
         self._elliptic = bool(self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC)
         if self._elliptic and mjx.make_data(self.mx)._impl.ncon == 0:
@@ -125,9 +182,9 @@ class MjxBackend:
             pyramidal = copy.deepcopy(self.model)
             pyramidal.opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
             self.mx = mjx.put_model(pyramidal, device=self.device)
-        self.reset = _jit(self._reset, compiler_options)
-        self.step_control = _jit(self._step_control, compiler_options)
-        self.observe = _jit(self._observe, compiler_options)
+        self.reset = _jit(self._reset, compiler_options, level_barriers)
+        self.step_control = _jit(self._step_control, compiler_options, level_barriers)
+        self.observe = _jit(self._observe, compiler_options, level_barriers)
 
     def _m(self, varying):
         return self.mx.replace(**varying) if varying else self.mx
