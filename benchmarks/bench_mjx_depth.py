@@ -19,13 +19,15 @@ per case (stderr, as they finish) and a summary (stdout).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import time
 
-from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, tree_depth, tree_level_barriers
+with contextlib.redirect_stdout(sys.stderr):   # MJX prints a warp notice on import: keep stdout JSON
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, tree_depth, tree_level_barriers
 
 OPTION_SETS = {"default": ({}, False), "no_fusion": (DEEP_TREE_OPTIONS, False), "barriers": ({}, True)}
 

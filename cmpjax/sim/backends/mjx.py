@@ -35,17 +35,19 @@ from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsPara
 # Why deep trees are slow on MJX: MJX builds each kinematic-tree level's pose from its parent's,
 # one ``vmap`` per level (``mujoco.mjx._src.scan``). XLA's fusion inlines the levels into each other
 # and re-evaluates the shared parent values once per use, so compile and run time grow exponentially
-# with tree depth (benchmarks/bench_mjx_depth.py). Two remedies, both measured on a 2-core CPU, 2
-# worlds, seconds per ``mjx.step`` of the depth-9 FR3 BoxFlip scene (0.069 s with XLA's defaults):
+# with tree depth. Two remedies, measured in one run on a 2-core CPU, 2 worlds, seconds per
+# ``mjx.step`` of the depth-9 FR3 BoxFlip scene (0.074 s with XLA's defaults;
+# benchmarks/results/cpu-2core-2026-12-17/mjx_depth9_modes_batch2.json):
 #  - level barriers (``level_barriers``): an ``optimization_barrier`` on each level's output, so
-#    XLA fuses within a level but not across levels: 0.0092 s (7.5x); the backend's default for
-#    trees of DEEP_TREE_DEPTH or more;
+#    XLA fuses within a level but not across levels: 0.012 s; the backend's default for trees of
+#    DEEP_TREE_DEPTH or more;
 #  - DEEP_TREE_OPTIONS, XLA's fusion passes off everywhere ("fusion" on CPU, "priority-fusion" on
-#    GPU): 0.018-0.022 s; pass as ``compiler_options``.
+#    GPU): 0.031 s; pass as ``compiler_options``.
 DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
 # From this depth on, ``level_barriers="auto"`` turns the barriers on (a 7-hinge chain's mjx.step:
-# 0.019 s fused, 0.0071 s unfused, even at depth 6; the depth-2 tool BoxFlip step is 0.0026 s
-# fused and 0.0037 s with barriers, so shallow trees keep XLA's full fusion).
+# 0.019 s fused, 0.0071 s unfused, even at depth 6; shallow trees such as the depth-2 tool BoxFlip
+# scene, 0.0026-0.0042 s fused and 0.0036-0.0037 s with barriers over two runs, keep XLA's fusion). Measured on CPU; on
+# GPU the barriers are on by the same mechanism, not yet measured (benchmarks/gpu_fr3_mjx.sh).
 DEEP_TREE_DEPTH = 7
 
 _barrier_state = threading.local()
