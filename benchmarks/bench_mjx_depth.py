@@ -21,10 +21,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
-import subprocess
 import sys
 import time
+
+from timing import run_in_fresh_process
 
 with contextlib.redirect_stdout(sys.stderr):   # MJX prints a warp notice on import: keep stdout JSON
     from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, tree_depth, tree_level_barriers
@@ -101,17 +101,9 @@ def main():
     rows = []
     for case, fn in cases:
         for opts in args.options.split(","):
-            cmd = [sys.executable, __file__, "--one", case, fn, opts, "--batch", str(args.batch),
-                   "--reps", str(args.reps)]
-            try:
-                p = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=os.environ)
-                line = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-                row = json.loads(line[-1]) if line else dict(case=case, fn=fn, options=opts,
-                                                              error=p.stderr.strip().splitlines()[-1:])
-            except subprocess.TimeoutExpired:
-                row = dict(case=case, fn=fn, options=opts, batch=args.batch, error=f"timeout {args.timeout} s")
-            rows.append(row)
-            print(json.dumps(row), file=sys.stderr, flush=True)
+            rows.append(run_in_fresh_process([__file__, "--one", case, fn, opts, "--batch", str(args.batch),
+                                              "--reps", str(args.reps)], args.timeout,
+                                             case=case, fn=fn, options=opts, batch=args.batch))
     print(json.dumps(dict(benchmark="bench_mjx_depth", batch=args.batch, results=rows), indent=1))
 
 

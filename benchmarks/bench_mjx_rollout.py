@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
-import subprocess
 import sys
 import time
+
+from timing import run_in_fresh_process
 
 MODES = ("barriers", "unfused", "fused")
 
@@ -63,16 +63,8 @@ def main():
     rows = []
     for mode in modes:
         for dur in durations:
-            cmd = [sys.executable, __file__, "--one", args.scene, mode, str(dur), "--batch", str(args.batch)]
-            try:
-                p = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=os.environ)
-                line = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
-                row = json.loads(line[-1]) if line else dict(mode=mode, duration_s=dur,
-                                                              error=p.stderr.strip().splitlines()[-1:])
-            except subprocess.TimeoutExpired:
-                row = dict(mode=mode, duration_s=dur, error=f"timeout {args.timeout} s")
-            rows.append(row)
-            print(json.dumps(row), file=sys.stderr, flush=True)
+            rows.append(run_in_fresh_process([__file__, "--one", args.scene, mode, str(dur), "--batch",
+                                              str(args.batch)], args.timeout, mode=mode, duration_s=dur))
     fits = {}
     for mode in modes:
         pts = [(r["duration_s"], r["wall_s"]) for r in rows if r.get("mode") == mode and "wall_s" in r]
