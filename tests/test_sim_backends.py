@@ -212,3 +212,14 @@ def test_tree_level_barriers_keep_mjx_kinematics_and_its_gradient():
     np.testing.assert_allclose(jax.grad(tip_x)(jnp.asarray(q)), fd, atol=1e-4)
     assert "optimization_barrier" in jax.jit(tip_x).lower(jnp.asarray(q)).as_text()
     assert "optimization_barrier" not in jax.jit(lambda qq: tip_x(qq, False)).lower(jnp.asarray(q)).as_text()
+
+
+def test_experts_run_refuses_n_threads_with_a_built_backend():
+    from cmpjax.sim import experts
+    be = make_backend("mujoco", TASK, n_threads=1)
+    try:
+        with pytest.raises(ValueError, match="n_threads"):
+            experts.run(TASK, "nominal", TASK.sample_physics(jax.random.PRNGKey(0), 1), experts.Hold(),
+                        backend=be, n_threads=2)
+    finally:
+        be.close()

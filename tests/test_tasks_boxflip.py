@@ -156,11 +156,11 @@ def test_fr3_expert_flips_and_do_nothing_fails():
 
 @pytest.mark.slow
 def test_fr3_backend_parity_through_first_contact():
-    """FR3 expert, 1.2 s (contact from ~0.95 s): float32 MJX vs float64 C MuJoCo, ~6 min on 2 cores.
-    The mjx backend's default (``level_barriers="auto"``) puts an optimization barrier between the
-    levels of this depth-9 tree (``sim.backends.mjx``, benchmarks/bench_mjx_depth.py). Finger-box
-    force within 10%; the box-step (box-box) contact force differed by 18% in the last ticks (MJX and C place
-    box-box contact points differently), so that pair gets 25%."""
+    """FR3 expert, 1.2 s (contact from ~0.95 s): float32 MJX vs float64 C MuJoCo, ~11 min on 2
+    cores. The mjx backend's default (``level_barriers="auto"``) puts an optimization barrier
+    between the levels of this depth-9 tree (``sim.backends.mjx``, benchmarks/bench_mjx_depth.py).
+    Finger-box force within 10%; the box-step (box-box) contact force differed by 18% in the last
+    ticks (MJX and C place box-box contact points differently), so that pair gets 25%."""
     from cmpjax.sim.backends import make_backend
     phys = FR3_TASK.sample_physics(jax.random.PRNGKey(0), 2)
     ctrl = experts.get_expert(FR3_TASK)

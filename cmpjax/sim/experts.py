@@ -319,7 +319,8 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
       controller: ``step(state, obs, wrench) -> (state, ImpedanceRef)``; its batched initial state
         is ``state0`` if given, else ``vmap(controller.init)`` of the initial observation.
       backend: ``sim.backends.make_backend`` kind, or a backend built for ``task``/``condition``
-        (e.g. an ``mjx`` backend with ``compiler_options``).  key: PRNG key (default 0).
+        (e.g. an ``mjx`` backend with ``level_barriers`` or ``compiler_options``).  key: PRNG key
+        (default 0).  n_threads: mujoco-backend workers, only with a backend kind.
       duration_s: default ``task.max_time_s``.
 
     Returns:
@@ -327,6 +328,8 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
     """
     if isinstance(backend, str):
         be = backends.make_backend(backend, task, condition, **({} if n_threads is None else {"n_threads": n_threads}))
+    elif n_threads is not None:
+        raise ValueError("experts.run: n_threads applies to a backend kind, not to a built backend")
     else:
         be = backend
     B = physics.qpos0.shape[0]

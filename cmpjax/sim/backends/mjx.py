@@ -45,9 +45,10 @@ from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsPara
 #    GPU): 0.031 s; pass as ``compiler_options``.
 DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
 # From this depth on, ``level_barriers="auto"`` turns the barriers on (a 7-hinge chain's mjx.step:
-# 0.019 s fused, 0.0071 s unfused, even at depth 6; shallow trees such as the depth-2 tool BoxFlip
-# scene, 0.0026-0.0042 s fused and 0.0036-0.0037 s with barriers over two runs, keep XLA's fusion). Measured on CPU; on
-# GPU the barriers are on by the same mechanism, not yet measured (benchmarks/gpu_fr3_mjx.sh).
+# 0.019 s fused, 0.0071 s unfused, even at depth 6). For the depth-2 tool BoxFlip scene two runs
+# disagreed (barriers 0.86x and 1.4x the fused step time), so shallow trees keep XLA's defaults.
+# Measured on CPU; on GPU the barriers are on by the same mechanism, not yet measured
+# (benchmarks/gpu_fr3_mjx.sh).
 DEEP_TREE_DEPTH = 7
 
 _barrier_state = threading.local()
