@@ -10,7 +10,8 @@ Cases (each in a fresh subprocess under ``--timeout`` seconds, so one blow-up do
 rest): a plain chain of ``n`` hinge bodies (``mjx.kinematics`` only, and a full ``mjx.step``) and
 the tasks' BoxFlip scenes (``mjx.step``), vmapped over ``--batch`` worlds, for each mode in
 ``--options``: ``default`` (XLA's), ``no_fusion`` (``DEEP_TREE_OPTIONS``) and ``barriers``
-(``tree_level_barriers``: an optimization barrier per tree level, fusion on). Prints one JSON row
+(``tree_level_barriers``: an optimization barrier per tree level, fusion on) and
+``barriers_no_fusion`` (both). Prints one JSON row
 per case (stderr, as they finish) and a summary (stdout).
 
     python benchmarks/bench_mjx_depth.py --depths 4,7,9 --batch 1   # CPU, a few minutes
@@ -29,7 +30,8 @@ from timing import run_in_fresh_process
 with contextlib.redirect_stdout(sys.stderr):   # MJX prints a warp notice on import: keep stdout JSON
     from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS, tree_depth, tree_level_barriers
 
-OPTION_SETS = {"default": ({}, False), "no_fusion": (DEEP_TREE_OPTIONS, False), "barriers": ({}, True)}
+OPTION_SETS = {"default": ({}, False), "no_fusion": (DEEP_TREE_OPTIONS, False), "barriers": ({}, True),
+               "barriers_no_fusion": (DEEP_TREE_OPTIONS, True)}
 
 
 def chain_xml(n: int) -> str:
@@ -96,7 +98,7 @@ def main():
     unknown = set(args.options.split(",")) - set(OPTION_SETS)
     if unknown:
         raise SystemExit(f"unknown option set(s) {sorted(unknown)}; known: {sorted(OPTION_SETS)}")
-    cases = [(f"chain:{n}", fn) for n in map(int, args.depths.split(",")) for fn in ("kinematics", "step")]
+    cases = [(f"chain:{n}", fn) for n in map(int, filter(None, args.depths.split(","))) for fn in ("kinematics", "step")]
     cases += [(s, "step") for s in args.scenes.split(",") if s]
     rows = []
     for case, fn in cases:

@@ -156,17 +156,23 @@ def test_fr3_expert_flips_and_do_nothing_fails():
 
 @pytest.mark.slow
 def test_fr3_backend_parity_through_first_contact():
-    """FR3 expert, 1.2 s (contact from ~0.95 s): float32 MJX vs float64 C MuJoCo, ~11 min on 2
-    cores. The mjx backend's default (``level_barriers="auto"``) puts an optimization barrier
-    between the levels of this depth-9 tree (``sim.backends.mjx``, benchmarks/bench_mjx_depth.py).
+    """FR3 expert, 1.2 s (contact from ~0.95 s): float32 MJX vs float64 C MuJoCo, on 2 cores.
+    The mjx backend's default (``level_barriers="auto"``) puts an optimization barrier between the
+    levels of this depth-9 tree (``sim.backends.mjx``, benchmarks/bench_mjx_depth.py). The suite
+    compiles at XLA optimisation level 0 (conftest), where the fused loops inside each level run
+    unoptimised: there one FR3 step over 2 worlds took 0.196 s with barriers, 0.064 s with fusion
+    off and 0.050 s with both (benchmarks/results/cpu-2core-2026-12-17/mjx_fr3_opt0.json), so this
+    test turns fusion off as well: 4.0 min, against 10.9 min with barriers only and 6.6 min with
+    fusion off only.
     Finger-box force within 10%; the box-step (box-box) contact force differed by 18% in the last
     ticks (MJX and C place box-box contact points differently), so that pair gets 25%."""
     from cmpjax.sim.backends import make_backend
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
     phys = FR3_TASK.sample_physics(jax.random.PRNGKey(0), 2)
     ctrl = experts.get_expert(FR3_TASK)
     ref = experts.run(FR3_TASK, "nominal", phys, ctrl, duration_s=1.2)
-    be = make_backend("mjx", FR3_TASK)
-    assert be.level_barriers and be.compiler_options is None
+    be = make_backend("mjx", FR3_TASK, compiler_options=DEEP_TREE_OPTIONS)
+    assert be.level_barriers
     res = experts.run(FR3_TASK, "nominal", phys, ctrl, duration_s=1.2, backend=be)
     assert not np.asarray(res.failed).any() and not np.asarray(ref.failed).any()
     assert np.all(np.asarray(ref.log.contact_force)[:, -1, 0] > 0.5)        # contact reached
