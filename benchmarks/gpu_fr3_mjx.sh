@@ -7,8 +7,8 @@
 #    tree), 1024 and 4096 worlds, same run (fr3.json / fr3.log);
 # 2. FR3 BoxFlip on mjx without barriers, XLA's defaults, 1024 worlds (fr3_fused.*);
 # 3. the same with XLA's fusion passes off, DEEP_TREE_OPTIONS (fr3_unfused.*);
-# 4. bench_mjx_depth.py: a depth-9 hinge chain and the FR3 scene in all three modes, 1024 worlds
-#    (depth.*).
+# 4. bench_mjx_depth.py: one FR3 BoxFlip mjx.step in all four modes (default, no_fusion, barriers,
+#    barriers_no_fusion), 1024 worlds (depth.*).
 # Each mjx row's closed_loop_first_call_s is its compile time. XLA compiles are cached in
 # /tmp/jax_cache, so a second call on the same warm machine does not recompile finished shapes.
 set -u
@@ -23,6 +23,6 @@ timeout "${3:-120}" python benchmarks/bench_sim.py $common --batches 1024 --back
   --mjx-level-barriers off > "$out/fr3_fused.json" 2> "$out/fr3_fused.log"
 timeout "${4:-120}" python benchmarks/bench_sim.py $common --batches 1024 --backends mjx \
   --mjx-level-barriers off --mjx-compiler-options unfused > "$out/fr3_unfused.json" 2> "$out/fr3_unfused.log"
-timeout "${5:-150}" python benchmarks/bench_mjx_depth.py --depths 9 --scenes boxflip_fr3 --batch 1024 \
+timeout "${5:-150}" python benchmarks/bench_mjx_depth.py --depths "" --scenes boxflip_fr3 --batch 1024 \
   --timeout 40 > "$out/depth.json" 2> "$out/depth.log"
 grep -h '"scene"\|"case"' "$out"/*.log | cut -c1-300
