@@ -1,13 +1,13 @@
 """Wall time of a closed-loop expert rollout on the ``mjx`` backend: compile against run.
 
 ``experts.run`` (scripted expert, impedance + sensing, ``sim.rollout``'s scanned jit) on a scene,
-for each backend mode in ``--modes`` (``barriers``: ``level_barriers=True``; ``unfused``:
-``level_barriers=False, compiler_options=DEEP_TREE_OPTIONS``; ``fused``: neither) and each
-simulated duration in ``--durations``. Each case runs in a fresh process (nothing cached), so its
+for each backend mode in ``--modes`` (``bench_mjx_depth.OPTION_SETS``: ``barriers``, ``no_fusion``,
+``default``, ``barriers_no_fusion``, passed as the backend's ``level_barriers`` and
+``compiler_options``) and each simulated duration in ``--durations``. Each case runs in a fresh process (nothing cached), so its
 wall time is compile + run; two durations give both, ``wall = compile + duration * run_s_per_sim_s``,
 fitted per mode in the summary. One JSON row per case on stderr, the summary on stdout.
 
-    python benchmarks/bench_mjx_rollout.py           # FR3 BoxFlip, 2 worlds, barriers vs unfused (CPU: ~20 min)
+    python benchmarks/bench_mjx_rollout.py           # FR3 BoxFlip, 2 worlds, barriers vs no_fusion (CPU: ~20 min)
 """
 from __future__ import annotations
 
@@ -17,9 +17,8 @@ import json
 import sys
 import time
 
+from bench_mjx_depth import OPTION_SETS
 from timing import run_in_fresh_process
-
-MODES = ("barriers", "unfused", "fused")
 
 
 def run_case(scene: str, mode: str, duration: float, batch: int) -> dict:
@@ -27,13 +26,10 @@ def run_case(scene: str, mode: str, duration: float, batch: int) -> dict:
     with contextlib.redirect_stdout(sys.stderr):   # MJX prints a warp notice on import
         from cmpjax.sim import experts
         from cmpjax.sim.backends import make_backend
-        from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
         from cmpjax.sim.tasks import get_task
     task = get_task(scene)
-    kw = {"barriers": dict(level_barriers=True),
-          "unfused": dict(level_barriers=False, compiler_options=DEEP_TREE_OPTIONS),
-          "fused": dict(level_barriers=False)}[mode]
-    be = make_backend("mjx", task, **kw)
+    compiler_options, barriers = OPTION_SETS[mode]
+    be = make_backend("mjx", task, compiler_options=compiler_options or None, level_barriers=barriers)
     phys = task.sample_physics(jax.random.PRNGKey(0), batch)
     t = time.perf_counter()
     res = experts.run(task, "nominal", phys, experts.get_expert(task), duration_s=duration, backend=be)
@@ -45,7 +41,7 @@ def run_case(scene: str, mode: str, duration: float, batch: int) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="boxflip_fr3")
-    ap.add_argument("--modes", default="barriers,unfused")
+    ap.add_argument("--modes", default="barriers,no_fusion")
     ap.add_argument("--durations", default="0.2,3.2",
                     help="simulated seconds, comma list (compile time varies ~10%% between processes, so "
                          "spread them for the fit)")
@@ -57,8 +53,8 @@ def main():
         print(json.dumps(run_case(args.one[0], args.one[1], float(args.one[2]), args.batch)))
         return
     modes = args.modes.split(",")
-    if set(modes) - set(MODES):
-        raise SystemExit(f"unknown mode(s) {sorted(set(modes) - set(MODES))}; known: {list(MODES)}")
+    if set(modes) - set(OPTION_SETS):
+        raise SystemExit(f"unknown mode(s) {sorted(set(modes) - set(OPTION_SETS))}; known: {list(OPTION_SETS)}")
     durations = [float(d) for d in args.durations.split(",")]
     rows = []
     for mode in modes:

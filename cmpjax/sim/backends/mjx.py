@@ -42,7 +42,9 @@ from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsPara
 #    XLA fuses within a level but not across levels: 0.012 s; the backend's default for trees of
 #    DEEP_TREE_DEPTH or more;
 #  - DEEP_TREE_OPTIONS, XLA's fusion passes off everywhere ("fusion" on CPU, "priority-fusion" on
-#    GPU): 0.031 s; pass as ``compiler_options``.
+#    GPU): 0.031 s; pass as ``compiler_options``. Together with the barriers it is slower at XLA's
+#    defaults (0.024 s) but fastest at XLA optimisation level 0, which the test suite compiles at
+#    (0.050 s, against 0.196 s with barriers alone; mjx_fr3_opt0.json in the same folder).
 DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
 # From this depth on, ``level_barriers="auto"`` turns the barriers on (a 7-hinge chain's mjx.step:
 # 0.019 s fused, 0.0071 s unfused, even at depth 6). For the depth-2 tool BoxFlip scene two runs
