@@ -70,7 +70,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--n", type=int, default=16)
-    ap.add_argument("--tasks", default=",".join(TASKS))
+    ap.add_argument("--tasks", default=",".join(TASKS.names(paper="gipd")))
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     n = 3 if a.quick else a.n

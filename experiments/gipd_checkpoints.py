@@ -19,10 +19,10 @@ from __future__ import annotations
 import argparse
 import os
 
+from cmpjax.harness import config as hconfig
 from cmpjax.io import checkpoints, compile_cache, runs
-from cmpjax.io import config as config_io
 from cmpjax.methods.gipd import pipeline
-from cmpjax.methods.gipd.defaults import DEFAULTS
+from cmpjax.methods.gipd.config import GIPDConfig
 
 # Settings read only at execution time (prefixes): changing them needs no retraining.
 EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.chain_rates", "policy.ddim_steps", "executor.",
@@ -30,7 +30,7 @@ EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.chain_rates"
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="gipd_checkpoints", description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("run_dir")
     ap.add_argument("--methods", default=None, help="comma list (default: the run's eval.methods)")
     ap.add_argument("--nominal", type=int, default=None, help="nominal trials (default: the run's; 0 skips)")
@@ -43,18 +43,18 @@ def main(argv=None) -> dict:
     cfg_path = os.path.join(args.run_dir, "config.yaml")
     if not os.path.isfile(cfg_path):
         raise SystemExit(f"no run folder {args.run_dir!r} (missing config.yaml)")
-    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(cfg_path), where=cfg_path)
-    changed = config_io.apply_overrides(cfg, args.overrides)
-    bad = [k for k in config_io.differences(cfg, changed) if not k.startswith(EXECUTION_KEYS)]
+    cfg = hconfig.load_saved(GIPDConfig, cfg_path)
+    changed = hconfig.with_overrides(cfg, args.overrides)
+    bad = [k for k in hconfig.differences(cfg, changed) if not k.startswith(EXECUTION_KEYS)]
     if bad:
         raise SystemExit(f"only execution settings may be overridden ({', '.join(EXECUTION_KEYS)}); got {bad}")
     cfg = changed
     compile_cache.enable()
     ctx = pipeline.Context(cfg, args.run_dir, print)
-    methods = args.methods.split(",") if args.methods else list(cfg["eval"]["methods"])
-    pick = lambda given, key: int(cfg["eval"][key]) if given is None else given
-    conds = [(c, n) for c, n in (("nominal", pick(args.nominal, "nominal_trials")),
-                                 (pipeline.CHALLENGING[ctx.task.name], pick(args.challenging, "challenging_trials")))
+    methods = args.methods.split(",") if args.methods else list(cfg.eval.methods)
+    pick = lambda given, default: default if given is None else given
+    conds = [(c, n) for c, n in (("nominal", pick(args.nominal, cfg.eval.nominal_trials)),
+                                 (ctx.challenging, pick(args.challenging, cfg.eval.challenging_trials)))
              if n > 0]
     out = {"run": os.path.abspath(args.run_dir), "overrides": list(args.overrides), "methods": {}}
     for method in methods:

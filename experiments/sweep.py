@@ -11,9 +11,15 @@ backend the worlds are sharded over every local device (``cmpjax.sim.sharding``)
 ``<run>/sweeps/<ts>/``: sweep.md, sweep.json, sweep.png, log.txt.
 """
 import sys
-from pathlib import Path
 
-from cmpjax.methods.gipd.sweep import main
+from cmpjax.harness.cli import EXPECTED
 
 if __name__ == "__main__":
-    main(sys.argv[1:], config_dir=Path(__file__).resolve().parents[1] / "configs" / "sweep")
+    try:
+        from cmpjax.methods.gipd.sweep import main
+        main(sys.argv[1:])
+    except KeyboardInterrupt:
+        sys.exit(130)
+    except EXPECTED as e:
+        print(f"sweep: error: {e}", file=sys.stderr)
+        sys.exit(2)

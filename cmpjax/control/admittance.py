@@ -84,8 +84,8 @@ class Params:
     tau_release: jnp.ndarray
 
 
-_DEFAULTS = dict(
-    v_ret=0.02, v_search=0.01, v_min=0.0, v_max=0.02, f_s=5.0, f_over=30.0, f_loss=2.0,
+DEFAULTS = dict(
+    v_ret=0.02, v_search=0.05, v_min=0.0, v_max=0.05, f_s=5.0, f_over=30.0, f_loss=2.0,
     a_max=0.5, rho_max=0.03, a_on=0.6, a_off=0.4, n_on=5, n_off=20, z_on=0.8, z_dwell=10,
     n_min_norm=0.5, max_dir_change=0.05, rho_reanchor=1e-4, f_lat_max=60.0, tau_max=10.0,
     max_age=0.02, tau_release=0.2)
@@ -104,10 +104,10 @@ def make_params(mode: str = "search", **overrides) -> Params:
     """
     if mode not in _MODES:
         raise ValueError(f"mode must be one of {sorted(_MODES)}, got {mode!r}")
-    unknown = set(overrides) - set(_DEFAULTS)
+    unknown = set(overrides) - set(DEFAULTS)
     if unknown:
         raise ValueError(f"unknown executor parameters {sorted(unknown)}")
-    cfg = {**_DEFAULTS, **overrides}
+    cfg = {**DEFAULTS, **overrides}
     for name in ("v_ret", "f_s", "f_over", "a_max", "rho_max", "n_on", "n_off", "z_dwell",
                  "n_min_norm", "max_dir_change", "f_lat_max", "tau_max", "max_age", "tau_release"):
         positive(name, cfg[name])

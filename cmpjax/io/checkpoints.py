@@ -21,7 +21,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from cmpjax.io.runs import _to_jsonable
+from cmpjax.io.runs import to_jsonable
 
 _STATE, _META = "state", "metadata"
 
@@ -73,7 +73,7 @@ class Manager:
     def save(self, step: int, tree: Any, metadata: dict | None = None, force: bool = True) -> None:
         """Write ``tree`` and ``metadata`` (JSON-serialisable; arrays become lists) as ``step``."""
         args = ocp.args.Composite(**{_STATE: ocp.args.StandardSave(_as_saveable(tree)),
-                                     _META: ocp.args.JsonSave(_to_jsonable(metadata or {}))})
+                                     _META: ocp.args.JsonSave(to_jsonable(metadata or {}))})
         self._mgr.save(int(step), args=args, force=force)
         self._mgr.wait_until_finished()
 

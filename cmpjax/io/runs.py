@@ -9,14 +9,16 @@ fsync, ``os.replace``), so an interrupted run never leaves a half-written result
 from __future__ import annotations
 
 import datetime as _dt
-import glob
 import json
 import os
-import shutil
 import tempfile
 from typing import Any, Callable
 
 import numpy as np
+
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -26,6 +28,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)   # mkstemp makes 0600; give the file the mode open() would
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -41,11 +44,12 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def _to_jsonable(x: Any) -> Any:
+def to_jsonable(x: Any) -> Any:
+    """Nested dicts/lists of plain Python values (numpy scalars and arrays converted)."""
     if isinstance(x, dict):
-        return {str(k): _to_jsonable(v) for k, v in x.items()}
+        return {str(k): to_jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_to_jsonable(v) for v in x]
+        return [to_jsonable(v) for v in x]
     if isinstance(x, (np.generic,)):
         return x.item()
     if hasattr(x, "shape") and hasattr(x, "tolist"):
@@ -53,8 +57,28 @@ def _to_jsonable(x: Any) -> Any:
     return x
 
 
+def atomic_savez(path: str | os.PathLike, **arrays) -> None:
+    """``np.savez`` written atomically (a reader sees the whole archive or none)."""
+    import io
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz``; a missing or corrupt file is an error naming it."""
+    import zipfile
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"missing file {path}")
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise ValueError(f"{path} is corrupt ({e}); rerun the stage that writes it (--rerun STAGE)") from None
+
+
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(_to_jsonable(obj), indent=2, sort_keys=False) + "\n")
+    atomic_write_text(path, json.dumps(to_jsonable(obj), indent=2, sort_keys=False) + "\n")
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -82,60 +106,6 @@ def latest_run_dir(root: str | os.PathLike, experiment: str) -> str | None:
     return os.path.join(folder, runs[-1]) if runs else None
 
 
-class Stages:
-    """Record of finished pipeline stages in ``<run>/stages.json`` (atomic), for ``--resume``.
-
-    ``stages.run(name, fn)`` returns the stored result of a finished stage, or calls ``fn()``,
-    stores its JSON-able result and marks the stage done.
-    """
-
-    def __init__(self, run_dir: str, log: Callable[[str], None] = print):
-        self.path = os.path.join(run_dir, "stages.json")
-        self.log = log
-        self.done: dict[str, Any] = read_json(self.path) if os.path.exists(self.path) else {}
-
-    def run(self, name: str, fn: Callable[[], Any]) -> Any:
-        if name in self.done:
-            self.log(f"[resume] stage {name!r} already done, reusing its outputs")
-            return self.done[name]
-        result = fn()
-        self.done[name] = _to_jsonable(result)
-        atomic_write_json(self.path, self.done)
-        return self.done[name]
-
-
-def copy_stages(src_run: str, dst_run: str, names, patterns, subdir: str = "data") -> dict:
-    """Mark stages ``names`` of ``src_run`` done in ``dst_run``, copying their files.
-
-    ``patterns`` (globs) name the files under ``<run>/<subdir>`` those stages wrote. The files are
-    copied first and ``stages.json`` is written last (atomically), so an interrupted copy leaves
-    the stages to be recomputed, never marked done without their files. Returns the copied
-    stages' stored results.
-
-    Raises:
-      FileNotFoundError: ``src_run`` has no ``stages.json``.
-      ValueError: a stage of ``names`` has not finished in ``src_run``.
-    """
-    path = os.path.join(src_run, "stages.json")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{src_run} is not a run folder (no stages.json)")
-    done = read_json(path)
-    missing = [n for n in names if n not in done]
-    if missing:
-        raise ValueError(f"{src_run} has not finished stage(s) {missing}; finish it with --resume first")
-    dst_data = os.path.join(dst_run, subdir)
-    os.makedirs(dst_data, exist_ok=True)
-    for pattern in patterns:
-        for f in sorted(glob.glob(os.path.join(src_run, subdir, pattern))):
-            tmp = os.path.join(dst_data, ".tmp-" + os.path.basename(f))
-            shutil.copy2(f, tmp)
-            os.replace(tmp, os.path.join(dst_data, os.path.basename(f)))
-    out = {n: done[n] for n in names}
-    dst = os.path.join(dst_run, "stages.json")
-    atomic_write_json(dst, {**(read_json(dst) if os.path.exists(dst) else {}), **out})
-    return out
-
-
 class Tee:
     """A log function: print a line to stdout (flushed) and append it to ``path``."""
 
@@ -146,3 +116,31 @@ class Tee:
         print(msg, flush=True)
         with open(self.path, "a") as f:
             f.write(msg + "\n")
+
+
+def latest_finished_run(experiment: str, root: str = "runs") -> str:
+    """The newest run folder of ``experiment`` that finished (has ``metrics.json``), looked for in
+    ``root`` under the working directory and each of its parents (a notebook starts in ``notebooks/``).
+
+    Raises:
+      FileNotFoundError: none found; the message says where it looked and how to make one.
+    """
+    here = os.path.abspath(os.getcwd())
+    looked = []
+    for folder in [here, *_parents(here)]:
+        base = os.path.join(folder, root, experiment)
+        looked.append(base)
+        if os.path.isdir(base):
+            done = sorted(d for d in os.listdir(base) if os.path.isfile(os.path.join(base, d, "metrics.json")))
+            if done:
+                return os.path.join(base, done[-1])
+    raise FileNotFoundError(f"no finished {experiment} run (a folder with metrics.json) in {', '.join(looked)}; "
+                            f"run the experiment first, or set the run folder explicitly")
+
+
+def _parents(path: str) -> list[str]:
+    out = []
+    while os.path.dirname(path) != path:
+        path = os.path.dirname(path)
+        out.append(path)
+    return out

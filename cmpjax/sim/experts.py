@@ -350,8 +350,6 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
 
 
 def get_expert(task, **kwargs):
-    """The scripted expert of ``task`` (by ``task.name``); kwargs go to its constructor."""
-    experts = {"boxflip": BoxFlipExpert, "boxflip_fr3": BoxFlipExpert, "mcb": MCBExpert, "lego": LegoExpert}
-    if task.name not in experts:
-        raise ValueError(f"no expert for task {task.name!r}; known: {sorted(experts)}")
-    return experts[task.name](task, **kwargs)
+    """The scripted expert of ``task`` (its registered ``TaskSpec.expert``); kwargs go to its constructor."""
+    from cmpjax.sim.tasks import TASKS
+    return globals()[TASKS.get(task.name).expert](task, **kwargs)

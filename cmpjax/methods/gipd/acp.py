@@ -95,13 +95,13 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> d
     """Build the ACP dataset from the initial demonstrations, train, save ``policy_<tag>``
     (checkpoints in ``ckpt_<tag>``; init key ``init-<tag>``)."""
     cfg = ctx.cfg
-    c = cfg["acp"]
-    H, h_o = int(cfg["policy"]["horizon"]), int(cfg["policy"]["obs_history"])
+    c = cfg.acp
+    H, h_o = int(cfg.policy.horizon), int(cfg.policy.obs_history)
     s = demos.stride
     hist_l, buf_l, act_l, ep_l = [], [], [], []
     for e in range(demos.n):
         p, q, f, obs = demos.tcp_pos[e], demos.tcp_quat[e], demos.wrench[e, :, :3], demos.obs[e]
-        vt, k = labels_from_demo(p, f, c["k_high"], c["k_low"], cfg["labels"]["f_low"], cfg["labels"]["f_high"])
+        vt, k = labels_from_demo(p, f, c.k_high, c.k_low, cfg.labels.f_low, cfg.labels.f_high)
         T = p.shape[0]
         pad = lambda x: np.concatenate([x, np.repeat(x[-1:], H * s, 0)], 0)
         P, Q, VT, Kk = pad(p), pad(q), pad(vt), pad(k)
@@ -119,9 +119,9 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> d
     scaler = spectral.fit_minmax(wrench_features(jnp.asarray(buf[tr_i])))
     model = ACPModel(variables={}, obs_norm=gdata.fit_normalizer(hist[tr_i], 1),
                      act_norm=gdata.fit_normalizer(act[tr_i], 1), spec=scaler, h_o=h_o, horizon=H,
-                     diffusion_steps=int(cfg["policy"]["diffusion_steps"]),
-                     sample_steps=int(cfg["policy"]["ddim_steps"]),
-                     down_dims=tuple(int(d) for d in cfg["policy"]["down_dims"]))
+                     diffusion_steps=int(cfg.policy.diffusion_steps),
+                     sample_steps=int(cfg.policy.ddim_steps),
+                     down_dims=tuple(int(d) for d in cfg.policy.down_dims))
     sched = diffusion.cosine_schedule(model.diffusion_steps)
     net = network(model.down_dims)
     data = {"hist": hist, "buf": buf, "act": act}
@@ -189,12 +189,13 @@ class ACPState:
     rejected: jnp.ndarray
 
 
-def make_executor(model: ACPModel, c: dict, k_rot: float, task, clip_stiffness: bool = False):
-    """``(init, executor_fn)``: the ACP policy queried every policy step inside the control loop.
+def make_executor(model: ACPModel, c, k_rot: float, task, clip_stiffness: bool = False):
+    """``(init, executor_fn)``: the ACP policy queried every policy step inside the control loop
+    (``c``: the experiment's ``ACPConfig``).
     ``executor_fn`` is a :class:`ParamFn` bound to ``model``: other checkpoints reuse the compile.
     ``clip_stiffness`` clips the predicted ``k`` into its labels' range ``[k_low, k_high]``."""
     obs_dim = int(model.obs_norm.mean.shape[-1])
-    k_high = float(c["k_high"])
+    k_high = float(c.k_high)
 
     def init():
         z3, zq = jnp.zeros(3), jnp.array([1.0, 0, 0, 0])
@@ -203,8 +204,8 @@ def make_executor(model: ACPModel, c: dict, k_rot: float, task, clip_stiffness: 
                         vt0=z3, vt1=z3, k0=jnp.asarray(k_high), k1=jnp.asarray(k_high),
                         axis=jnp.array([0.0, 0.0, 1.0]), started=jnp.asarray(False), rejected=jnp.asarray(0, jnp.int32))
 
-    k_range = (float(c["k_low"]), k_high) if clip_stiffness else None
-    step = _executor_step(task, float(k_rot), k_high, float(c["max_pos_step"]), float(c["max_rot_step"]), k_range)
+    k_range = (float(c.k_low), k_high) if clip_stiffness else None
+    step = _executor_step(task, float(k_rot), k_high, float(c.max_pos_step), float(c.max_rot_step), k_range)
     return init, ParamFn(step, model)
 
 

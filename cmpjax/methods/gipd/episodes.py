@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from cmpjax.io.runs import atomic_write_bytes
+from cmpjax.io.runs import atomic_write_bytes, load_npz
 
 LOG_EVERY = 10  # control ticks per log entry of the GIPD pipeline (50 Hz at 500 Hz control)
 EVENT_NAMES = ("contact_lost", "stall", "slip", "jam")
@@ -92,10 +92,7 @@ class Episodes:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Episodes":
-        if not os.path.exists(path):
-            raise FileNotFoundError(f"episodes file not found: {path}")
-        with np.load(path) as z:
-            kw = {k: z[k] for k in z.files}
+        kw = load_npz(path)
         kw["log_dt"] = float(kw["log_dt"])
         kw["stride"] = int(kw["stride"])
         return cls(**kw)

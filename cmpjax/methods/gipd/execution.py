@@ -192,14 +192,14 @@ def check_chain_rates(rates: str, name: str = "chain_rates") -> None:
 
 
 def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, control_dt: float,
-                k_ref: float = 1.0, steps: int | None = None, chain_rates: str = "pose",
+                steps: int | None = None, chain_rates: str = "pose",
                 k_bounds: tuple[float, float] | None = None, anchor: str = "reference") -> ParamFn:
     """GIPD policy function: sample a nominal GIP from the observation history (eqs. 1-3, 12-15),
     refit it exactly (it lies in the decoder's span) and decode it at the control-rate timestamps
     of the next policy step (``ticks + 1`` samples; the last one is the next boundary).
 
-    The GIP's stiffness channel is in units of ``k_ref`` N/m (the AIRM loss is scale-invariant; the
-    scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``. ``chain_rates``: which
+    The GIP's stiffness channel is in units of ``policy.config.k_ref`` N/m (the AIRM loss is
+    scale-invariant; the scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``. ``chain_rates``: which
     rates the next boundary inherits (:func:`_next_boundary`). ``k_bounds = (lo, hi)`` N/m clips
     the commanded stiffness's eigenvalues into that range (``spd.clip_spd``; axes kept), e.g. the
     range its labels span; the plan chain (next boundary) keeps the sampled value. ``anchor``:
@@ -214,7 +214,7 @@ def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, cont
         if not 0.0 < lo <= hi:
             raise ValueError(f"k_bounds must satisfy 0 < lo <= hi, got {k_bounds!r}")
         k_bounds = (lo, hi)
-    return ParamFn(_gipd_step(task, int(ticks), float(control_dt), float(k_ref), steps, chain_rates, k_bounds,
+    return ParamFn(_gipd_step(task, int(ticks), float(control_dt), float(policy.config.k_ref), steps, chain_rates, k_bounds,
                               anchor), (policy, a_model, z_model))
 
 
@@ -259,18 +259,19 @@ def dp_policy(task, policy: gpolicy.Policy, ticks: int, control_dt: float, stiff
     """Diffusion Policy baseline: sample a Cartesian pose chunk (no geometric decoding), execute its
     first segment linearly interpolated (slerp) at the control rate with a fixed isotropic
     stiffness and no force coupling (A = 0). A :class:`ParamFn` bound to ``policy``."""
-    return ParamFn(_dp_step(task, int(ticks), float(control_dt), float(stiffness), steps), policy)
+    return ParamFn(_dp_step(task, int(ticks), float(control_dt), float(stiffness), float(policy.config.k_ref), steps),
+                   policy)
 
 
 @functools.lru_cache(maxsize=64)
-def _dp_step(task, ticks, control_dt, stiffness, steps) -> Callable:
+def _dp_step(task, ticks, control_dt, stiffness, k_ref, steps) -> Callable:
     K = stiffness * jnp.eye(3)
     w = jnp.arange(ticks + 1, dtype=jnp.float32) / ticks
 
     def policy_fn(policy, ps: BoundaryState, obs, key):
         o = task.observe(obs)
         hist = push_history(ps.frame, ps.hist, o)
-        b0 = initial_boundary(obs, K, ps.b.n)
+        b0 = initial_boundary(obs, K / k_ref, ps.b.n)    # the boundary in the policy's units, like training's
         b = jax.tree_util.tree_map(lambda x, y: jnp.where(ps.frame == 0, x, y), b0, ps.b)
         traj = gpolicy.sample(policy, hist, b, key, steps=steps)
         p = traj.p[0] + w[:, None] * (traj.p[1] - traj.p[0])

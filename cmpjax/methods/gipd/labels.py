@@ -38,6 +38,7 @@ from flax import struct
 from cmpjax._checks import positive, trailing
 from cmpjax.geometry import quaternion as quat
 from cmpjax.geometry import spd
+from cmpjax.methods.gipd.config import LabelsConfig
 from cmpjax.primitives import gip
 from cmpjax.primitives.dmp import finite_diff
 
@@ -61,11 +62,15 @@ class LabelParams:
     half_width: int = struct.field(pytree_node=False, default=10)
 
 
-def make_label_params(half_width: int = 10, sigma: float = 4.0, v_min: float = 2e-3,
-                      f_min: float = 1.0, eps: float = 1e-6, f_low: float = 2.0,
-                      f_high: float = 15.0, k_max: float = 1000.0, k_min: float = 150.0,
-                      k_perp: float = 1000.0) -> LabelParams:
-    """Validated :class:`LabelParams` (defaults are reconstructions, not from the paper)."""
+_D = LabelsConfig()
+
+
+def make_label_params(half_width: int = _D.half_width, sigma: float = 4.0, v_min: float = 2e-3,
+                      f_min: float = 1.0, eps: float = 1e-6, f_low: float = _D.f_low,
+                      f_high: float = _D.f_high, k_max: float = _D.k_max, k_min: float = _D.k_min,
+                      k_perp: float = _D.k_perp) -> LabelParams:
+    """Validated :class:`LabelParams` (defaults: the GIPD experiment's :class:`LabelsConfig`;
+    reconstructions, the paper gives none)."""
     if int(half_width) < 0:
         raise ValueError(f"half_width must be >= 0, got {half_width!r}")
     for name, val in (("sigma", sigma), ("eps", eps), ("k_max", k_max), ("k_min", k_min),

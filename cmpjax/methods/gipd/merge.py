@@ -11,13 +11,14 @@ same backend and device, each method once) and writes the combined ``tables.md``
 """
 from __future__ import annotations
 
-import copy
 import os
 
-from cmpjax.io import config as config_io
+from cmpjax.harness import config as hconfig
 from cmpjax.io import runs
-from cmpjax.methods.gipd.defaults import DEFAULTS
-from cmpjax.methods.gipd.pipeline import DATA_STAGES, render_report
+from cmpjax.methods import METHODS
+from cmpjax.methods.gipd.config import GIPDConfig
+from cmpjax.methods.gipd.pipeline import DATA_STAGES
+from cmpjax.methods.gipd.report import render_report
 
 # Config keys the runs of one comparison may differ in: which methods each ran, and how the C
 # engine spread its worlds over workers (every world steps alone: the same floats either way).
@@ -30,8 +31,7 @@ def _load(run_dir: str) -> tuple[dict, dict]:
     for name in ("config.yaml", "metrics.json"):
         if not os.path.isfile(os.path.join(run_dir, name)):
             raise FileNotFoundError(f"{run_dir}: no {name} (not a finished GIPD run)")
-    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(os.path.join(run_dir, "config.yaml")),
-                          where=f"{run_dir}/config.yaml")
+    cfg = hconfig.load_saved(GIPDConfig, os.path.join(run_dir, "config.yaml"))
     return cfg, runs.read_json(os.path.join(run_dir, "metrics.json"))
 
 
@@ -52,7 +52,7 @@ def merge_runs(run_dirs, out_dir: str) -> str:
     cfg0, m0 = loaded[0]
     owner: dict[str, str] = {}
     for d, (cfg, m) in zip(run_dirs, loaded):
-        clash = [k for k in config_io.differences(cfg0, cfg) if k not in MAY_DIFFER]
+        clash = [k for k in hconfig.differences(cfg0, cfg) if k not in MAY_DIFFER]
         if clash:
             raise ValueError(f"{d} differs from {run_dirs[0]} in {clash}: not one comparison")
         for k in (*INFO_KEYS, *DATA_STAGES):
@@ -63,16 +63,15 @@ def merge_runs(run_dirs, out_dir: str) -> str:
             if meth in owner:
                 raise ValueError(f"method {meth!r} is in both {owner[meth]} and {d}")
             owner[meth] = d
-    order = [x for x in DEFAULTS["eval"]["methods"] if x in owner]
+    order = [x for x in METHODS.names(paper="gipd") if x in owner]
     metrics = {d: m for d, (_, m) in zip(run_dirs, loaded)}
     results = {k: m0[k] for k in DATA_STAGES}
     for section in ("train", "select"):
         results[section] = {x: metrics[owner[x]][section][x] for x in order if x in metrics[owner[x]][section]}
     results["eval"] = {c: {x: metrics[owner[x]]["eval"][c][x] for x in order} for c in ("nominal", "challenging")}
-    cfg = copy.deepcopy(cfg0)
-    cfg["eval"]["methods"] = order
+    cfg = hconfig.updated(cfg0, {"eval.methods": order})
     os.makedirs(out_dir, exist_ok=True)
-    runs.atomic_write_text(os.path.join(out_dir, "config.yaml"), config_io.dump_yaml(cfg))
+    runs.atomic_write_text(os.path.join(out_dir, "config.yaml"), hconfig.to_yaml(cfg))
     info = {k: m0[k] for k in INFO_KEYS}
     info["merged_from"] = {x: os.path.abspath(owner[x]) for x in order}
     gipd_log = os.path.join(owner["gipd"], "data", "eval_gipd_nominal.npz") if "gipd" in owner else None

@@ -51,6 +51,8 @@ class PolicyConfig:
       cond_rates: condition the network on the boundary's rates (``Xdot_b``, 15 values) besides the
         observation history. The decoder meets them either way (eq. 8); without them the network
         cannot copy the previous plan's speed into the next one.
+      k_ref: N/m, the unit of the stiffness channel (targets and boundaries are ``K / k_ref``; the
+        command is ``k_ref K``). Saved with the policy, so it loads without its run's config.
     """
 
     obs_dim: int
@@ -70,12 +72,15 @@ class PolicyConfig:
     n_groups: int = 8
     head_hidden: tuple = (256,)
     cond_rates: bool = True
+    k_ref: float = 1.0
 
     def __post_init__(self):
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
         if self.schedule not in ("cosine", "linear"):
             raise ValueError(f"schedule must be 'cosine' or 'linear', got {self.schedule!r}")
+        if not float(self.k_ref) > 0:
+            raise ValueError(f"k_ref must be > 0 N/m, got {self.k_ref!r}")
         for name in ("obs_dim", "h_o", "horizon", "diffusion_steps", "sample_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
@@ -100,6 +105,8 @@ class PolicyConfig:
     @classmethod
     def from_json(cls, d: dict) -> "PolicyConfig":
         d = dict(d)
+        if "k_ref" not in d:
+            raise ValueError("this policy was saved without its stiffness unit k_ref (an older cmpjax); retrain it")
         d["gip"] = gip.GIPConfig(**d["gip"])
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 

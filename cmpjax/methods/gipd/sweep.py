@@ -12,6 +12,8 @@ variable), ``stages.json`` (finished (method, condition) batches, reused by ``--
 """
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 from typing import Callable
 
@@ -21,50 +23,27 @@ import numpy as np
 
 from cmpjax.eval import sweep as esweep
 from cmpjax.eval import tables
+from cmpjax.harness import config as hconfig
 from cmpjax.methods.gipd import pipeline
-from cmpjax.sim import sharding
-
-DEFAULTS = {
-    "run": None,                # finished GIPD run folder whose policies are evaluated (required)
-    "grid": {                   # swept variables (null = not swept); see cmpjax.eval.sweep
-        "condition": None,
-        "object_mass_scale": [1, 2, 3, 5, 8],
-        "friction_scale": None,
-        "tool_offset_y": None,
-    },
-    "methods": ["gipd", "acp", "dp"],   # any of gipd, acp, dp, expert (the scripted demonstrator)
-    "seeds": [0, 1, 2],         # evaluation seeds (initial-state draws)
-    "trials": 10,               # trials per cell and seed
-    "backend": "auto",          # mujoco | mjx | auto (mjx on a GPU)
-    "shard": True,              # mjx: spread the worlds over all local devices
-    "n_threads": 2,             # mujoco backend workers
-    "parallel": "process",      # mujoco backend workers: process or thread (see the run defaults)
-    "episode_s": None,          # None = the task's episode length
-}
-
-METHODS = ("gipd", "acp", "dp", "expert")
+from cmpjax.methods.gipd.config import GIPDConfig, SweepConfig, sweep_methods
+from cmpjax.sim import backends, sharding
 
 
-def grid_cells(cfg: dict) -> tuple[list[dict], list[str]]:
+
+def grid_cells(cfg: SweepConfig) -> tuple[list[dict], list[str]]:
     """Cells of the config's grid and the names of the swept variables (non-null entries)."""
-    grid = {k: v for k, v in cfg["grid"].items() if v is not None}
-    if not grid:
-        raise ValueError("the sweep grid is empty: give at least one variable, e.g. grid.object_mass_scale=[1,5]")
+    grid = {k: list(v) for k, v in dataclasses.asdict(cfg.grid).items() if v is not None}
     return esweep.expand_grid(grid), list(grid)
 
 
-def make_context(run_cfg: dict, sweep_cfg: dict, run_dir: str, log: Callable[[str], None]) -> pipeline.Context:
+def make_context(run_cfg: GIPDConfig, sweep_cfg: SweepConfig, run_dir: str, log: Callable[[str], None]) -> pipeline.Context:
     """A pipeline Context over the trained run, with the sweep's backend, threads, episode length
     and (mjx, ``shard``) a world mesh over all local devices."""
-    from cmpjax.io.config import merge
-    from cmpjax.methods.gipd.defaults import DEFAULTS as RUN_DEFAULTS
-
-    run_cfg = merge(RUN_DEFAULTS, run_cfg, where="the run's config.yaml")   # keys added since the run keep defaults
-    cfg = dict(run_cfg, backend=sweep_cfg["backend"], n_threads=sweep_cfg["n_threads"],
-               parallel=sweep_cfg["parallel"],
-               episode_s=sweep_cfg["episode_s"] if sweep_cfg["episode_s"] is not None else run_cfg["episode_s"])
-    kind = pipeline.backends.default_kind() if cfg["backend"] == "auto" else cfg["backend"]
-    mesh = sharding.world_mesh() if (sweep_cfg["shard"] and kind == "mjx") else None
+    cfg = dataclasses.replace(run_cfg, backend=sweep_cfg.backend, n_threads=sweep_cfg.n_threads,
+                              parallel=sweep_cfg.parallel,
+                              episode_s=run_cfg.episode_s if sweep_cfg.episode_s is None else sweep_cfg.episode_s)
+    kind = backends.resolve_kind(cfg.backend)
+    mesh = sharding.world_mesh() if (sweep_cfg.shard and kind == "mjx") else None
     return pipeline.Context(cfg, run_dir, log, mesh=mesh)
 
 
@@ -74,10 +53,10 @@ def rollout_cells(ctx: pipeline.Context, method: str, condition: str, cells: lis
     Worlds are ordered (cell, seed, trial); the batch is padded (copies of the last world) to divide
     over ``ctx.mesh``. Returns ``(Episodes of all B worlds, n real worlds)``.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    if method not in sweep_methods():
+        raise ValueError(f"unknown method {method!r}; known: {', '.join(sweep_methods())}")
     task = ctx.task
-    cond = pipeline.CHALLENGING[task.name] if condition == "challenging" else condition
+    cond = ctx.challenging if condition == "challenging" else condition
     model = task.model(cond)
     base = [task.sample_physics(ctx.key_for(f"sweep-{cond}-seed{int(s)}"), trials, cond) for s in seeds]
     worlds = [esweep.apply_cell(task, model, p, c) for c in cells for p in base]
@@ -103,16 +82,10 @@ def run_batch(ctx: pipeline.Context, method: str, condition: str, cells: list[di
             "wall_s": time.time() - t0, "worlds": eps.n, "devices": 1 if ctx.mesh is None else int(ctx.mesh.devices.size)}
 
 
-def run_sweep(ctx: pipeline.Context, sweep_cfg: dict, stages, log: Callable[[str], None]) -> dict:
-    """Every method x condition batch (resumable through ``stages``) -> summary rows and outcomes."""
+def run_sweep(ctx: pipeline.Context, sweep_cfg: SweepConfig, stages, log: Callable[[str], None]) -> dict:
+    """Every method x condition batch (resumable through ``stages``, a StageRunner) -> summary rows and outcomes."""
     cells, variables = grid_cells(sweep_cfg)
-    methods = list(sweep_cfg["methods"])
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        raise ValueError(f"methods has unknown entries {bad}; known: {', '.join(METHODS)}")
-    seeds, trials = list(sweep_cfg["seeds"]), int(sweep_cfg["trials"])
-    if trials < 1 or not seeds:
-        raise ValueError(f"need trials >= 1 and at least one seed, got trials={trials}, seeds={seeds}")
+    methods, seeds, trials = list(sweep_cfg.methods), list(sweep_cfg.seeds), sweep_cfg.trials
     conditions = list(dict.fromkeys(c.get("condition", "nominal") for c in cells))
     log(f"[sweep] {len(cells)} cells x {len(seeds)} seeds x {trials} trials, methods {methods}, "
         f"backend {ctx.backend_kind}, {1 if ctx.mesh is None else ctx.mesh.devices.size} device(s)")
@@ -138,60 +111,56 @@ def report_markdown(result: dict, caption: str) -> str:
     return f"# Sweep\n\n{body}\n\n_{caption}_\n"
 
 
-def main(argv: list[str] | None = None, config_dir: str | None = None) -> str:
+def main(argv: list[str] | None = None) -> str:
     """``experiments/sweep.py``: parse ``argv``, run (or resume) a sweep; returns the sweep folder."""
     import argparse
     import json
-    import os
-    from pathlib import Path
 
     from cmpjax.eval import plots
-    from cmpjax.io import compile_cache
-    from cmpjax.io import config as config_io
-    from cmpjax.io import runs
-    from cmpjax.methods.gipd.experiment import resolve_preset
+    from cmpjax.harness import presets
+    from cmpjax.harness.cli import resolve_run_dir
+    from cmpjax.harness.stages import RunError, StageRunner
+    from cmpjax.io import compile_cache, runs
 
-    config_dir = Path(config_dir) if config_dir else Path(__file__).resolve().parents[3] / "configs" / "sweep"
-    ap = argparse.ArgumentParser(prog="sweep", description="Batched ablation sweep of a trained GIPD run over task physics")
-    ap.add_argument("--config", default="default", help="preset in configs/sweep or a YAML path")
+    ap = argparse.ArgumentParser(prog="sweep", description="Batched ablation sweep of a trained GIPD run over task physics",
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=f"presets (--config): {', '.join(presets.names('sweep'))}\n\n"
+                                        f"config keys (key=value):\n{hconfig.keys_help(SweepConfig)}")
+    ap.add_argument("--config", default="default", help=f"preset ({', '.join(presets.names('sweep'))}) or a YAML path")
     ap.add_argument("--task", default="boxflip", help="with run=null: use the latest finished run of this task")
     ap.add_argument("--out", default="runs", help="root folder of the GIPD runs")
     ap.add_argument("--resume", nargs="?", const="latest", default=None,
                     help="reopen a sweep folder (default: the latest of the run) and skip its finished batches")
     ap.add_argument("overrides", nargs="*", help="key=value, e.g. run=runs/gipd_boxflip/<ts> grid.friction_scale=[0.5,1]")
     args = ap.parse_args(argv)
-    preset = resolve_preset(args.config, config_dir, "sweep")
-    cfg = config_io.load_config(DEFAULTS, preset, args.overrides)
-    run_dir = cfg["run"] or runs.latest_run_dir(args.out, f"gipd_{args.task}")
+    cfg = hconfig.parse(SweepConfig, presets.path("sweep", args.config), args.overrides)
+    run_dir = cfg.run or runs.latest_run_dir(args.out, f"gipd_{args.task}")
     if not run_dir or not os.path.exists(os.path.join(run_dir, "stages.json")):
-        raise FileNotFoundError(f"no trained GIPD run found (run={cfg['run']!r}, looked under {args.out}/gipd_{args.task}); "
-                                f"train one with `python experiments/gipd_{args.task}.py` or pass run=RUN_DIR")
-    cfg["run"] = run_dir
-    grid_cells(cfg)   # validate the grid before any heavy work
+        raise RunError(f"no trained GIPD run found (run={cfg.run!r}, looked under {args.out}/gipd_{args.task}); "
+                       f"train one with `python experiments/gipd_{args.task}.py` or pass run=RUN_DIR")
+    cfg = dataclasses.replace(cfg, run=run_dir)
     if args.resume:
-        sweep_dir = runs.latest_run_dir(run_dir, "sweeps") if args.resume == "latest" else args.resume
-        if not sweep_dir or not os.path.isdir(sweep_dir):
-            raise FileNotFoundError(f"--resume: no sweep folder found ({args.resume!r} under {run_dir}/sweeps)")
-        cfg = config_io.load_yaml(os.path.join(sweep_dir, "sweep_config.yaml"))
+        sweep_dir = resolve_run_dir(run_dir, "sweeps", args.resume)
+        cfg = hconfig.load_saved(SweepConfig, os.path.join(sweep_dir, "config.yaml"))
     else:
         sweep_dir = runs.new_run_dir(run_dir, "sweeps")
-        runs.atomic_write_text(os.path.join(sweep_dir, "sweep_config.yaml"), config_io.dump_yaml(cfg))
+        runs.atomic_write_text(os.path.join(sweep_dir, "config.yaml"), hconfig.to_yaml(cfg))
     log = runs.Tee(os.path.join(sweep_dir, "log.txt"))
     log(f"[sweep] run={run_dir} sweep={sweep_dir}")
     log(f"[sweep] compilation cache: {compile_cache.enable() or 'off'}")
-    run_cfg = config_io.load_yaml(os.path.join(run_dir, "config.yaml"))
+    run_cfg = hconfig.load_saved(GIPDConfig, os.path.join(run_dir, "config.yaml"))
     ctx = make_context(run_cfg, cfg, run_dir, log)
     t0 = time.time()
-    result = run_sweep(ctx, cfg, runs.Stages(sweep_dir, log=log), log)
+    result = run_sweep(ctx, cfg, StageRunner(sweep_dir, log=log), log)
     wall = time.time() - t0
     n_trials = sum(r["n"] for r in result["rows"])
     caption = (f"cmpjax sweep of {run_dir}, task {ctx.task.name}, backend {ctx.backend_kind} on {ctx.device} x "
-               f"{1 if ctx.mesh is None else ctx.mesh.devices.size}, seeds {cfg['seeds']}, {cfg['trials']} trials "
+               f"{1 if ctx.mesh is None else ctx.mesh.devices.size}, seeds {list(cfg.seeds)}, {cfg.trials} trials "
                f"per cell and seed; {n_trials} trials in {wall:.0f} s")
     md = report_markdown(result, caption)
     runs.atomic_write_text(os.path.join(sweep_dir, "sweep.md"), md)
     runs.atomic_write_json(os.path.join(sweep_dir, "sweep.json"),
-                           {**result, "config": cfg, "backend": ctx.backend_kind, "device": ctx.device,
+                           {**result, "config": hconfig.to_dict(cfg), "backend": ctx.backend_kind, "device": ctx.device,
                             "wall_s": wall, "trials_total": n_trials})
     plots.sweep_figure(result["rows"], result["variables"], os.path.join(sweep_dir, "sweep.png"),
                        f"{ctx.task.name}: success vs swept physics")

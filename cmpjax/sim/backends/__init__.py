@@ -18,6 +18,13 @@ def default_kind() -> str:
     return "mjx" if any(d.platform == "gpu" for d in jax.devices()) else "mujoco"
 
 
+def resolve_kind(kind: str) -> str:
+    """``kind`` with ``"auto"`` resolved by :func:`default_kind`; an unknown kind is a ValueError."""
+    if kind not in ("mujoco", "mjx", "auto"):
+        raise ValueError(f"backend kind must be 'mujoco', 'mjx' or 'auto', got {kind!r}")
+    return default_kind() if kind == "auto" else kind
+
+
 def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
     """Backend for a Task (compiled with ``task.build_spec(condition)``) or a ready ``Scene``.
 
@@ -29,11 +36,10 @@ def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
     """
     from cmpjax.sim.backends.common import Scene, scene_from_task
     scene = task if isinstance(task, Scene) else scene_from_task(task, condition)
-    kind = default_kind() if kind == "auto" else kind
+    kind = resolve_kind(kind)
     if kind == "mujoco":
         from cmpjax.sim.backends.mujoco import MujocoBackend
         return MujocoBackend(scene, **kwargs)
     if kind == "mjx":
         from cmpjax.sim.backends.mjx import MjxBackend
         return MjxBackend(scene, **kwargs)
-    raise ValueError(f"backend kind must be 'mujoco', 'mjx' or 'auto', got {kind!r}")

@@ -1,28 +1,67 @@
-"""cmpjax.sim.tasks: the GIPD task scenes (BoxFlip, MCB toggle, LEGO insertion) and a registry.
+"""cmpjax.sim.tasks: the task scenes and their registry ``TASKS``.
 
-``get_task(name)`` returns a task instance (one per name, so its compiled-model cache is shared);
-``TASKS`` lists the names.
+Each task is declared once, here, as a :class:`TaskSpec`: its scene, its scripted expert, its
+conditions (``nominal`` and the paper's challenging one) and the facts a method reads off it.
+``get_task(name)`` returns the scene (one instance per name, so its compiled-model cache is
+shared); ``python -m cmpjax list`` prints the registry.
 """
 from __future__ import annotations
 
 import functools
+import importlib
+from dataclasses import dataclass
+from typing import Literal
 
-TASKS = ("boxflip", "mcb", "lego", "boxflip_fr3")
+from cmpjax.registry import Registry
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One registered task.
+
+    Attributes:
+      name: registry name, e.g. ``"boxflip"``.
+      paper: the paper whose experiment it reproduces (``"gipd"``, ...).
+      scene: ``"module:Class"`` under ``cmpjax.sim.tasks`` and its constructor arguments.
+      expert: ``"Class"`` in ``cmpjax.sim.experts``, the privileged scripted demonstrator.
+      challenging: the paper's challenging condition (Table IV of GIPD), one of the scene's conditions.
+      interaction: which axis carries the correction (GIPD Table I): ``"contact"`` (support along
+        the reaction, the executor searches) or ``"motion"`` (resistance along progress).
+      description: one line for ``python -m cmpjax list``.
+    """
+    name: str
+    paper: str
+    scene: str
+    expert: str
+    challenging: str
+    interaction: Literal["contact", "motion"]
+    description: str
+    scene_args: tuple = ()
+
+    def make_scene(self):
+        module, cls = self.scene.split(":")
+        return getattr(importlib.import_module(f"cmpjax.sim.tasks.{module}"), cls)(*self.scene_args)
+
+    @property
+    def conditions(self) -> tuple[str, str]:
+        return ("nominal", self.challenging)
+
+
+TASKS: Registry[TaskSpec] = Registry("task")
+for _spec in (
+    TaskSpec("boxflip", "gipd", "boxflip:BoxFlip", "BoxFlipExpert", "heavy", "contact",
+             "flip a box against a wall with a compliant finger (3-DoF tool robot)"),
+    TaskSpec("boxflip_fr3", "gipd", "boxflip:BoxFlip", "BoxFlipExpert", "heavy", "contact",
+             "the BoxFlip scene on the 7-DoF Franka FR3", scene_args=("fr3",)),
+    TaskSpec("mcb", "gipd", "mcb:MCB", "MCBExpert", "low_friction", "motion",
+             "toggle a miniature circuit breaker's bistable lever"),
+    TaskSpec("lego", "gipd", "lego:Lego", "LegoExpert", "diagonal", "motion",
+             "press a LEGO brick onto its studs"),
+):
+    TASKS.register(_spec)
 
 
 @functools.lru_cache(maxsize=None)
 def get_task(name: str):
-    """The task scene called ``name`` (one of ``TASKS``)."""
-    if name == "boxflip":
-        from cmpjax.sim.tasks.boxflip import BoxFlip
-        return BoxFlip()
-    if name == "boxflip_fr3":
-        from cmpjax.sim.tasks.boxflip import BoxFlip
-        return BoxFlip("fr3")
-    if name == "mcb":
-        from cmpjax.sim.tasks.mcb import MCB
-        return MCB()
-    if name == "lego":
-        from cmpjax.sim.tasks.lego import Lego
-        return Lego()
-    raise ValueError(f"task name must be one of {TASKS}, got {name!r}")
+    """The task scene called ``name`` (a registered :class:`TaskSpec`)."""
+    return TASKS.get(name).make_scene()
