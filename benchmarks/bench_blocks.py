@@ -119,9 +119,9 @@ def bench_tank(batches, T, reps):
     @jax.jit
     def run(E0, xdot, F_e, s2):
         def body(s, u):
-            s, out = et.step(p, s, et.TankInputs(xdot=u[0], F_e=u[1], sigma2=u[2]))
+            s, out = et.step(p, s, et.Inputs(xdot=u[0], F_e=u[1], sigma2=u[2]))
             return s, None
-        s, _ = jax.lax.scan(body, et.TankState(E=E0), (xdot, F_e, s2))
+        s, _ = jax.lax.scan(body, et.State(E=E0), (xdot, F_e, s2))
         return s.E
 
     rows = []

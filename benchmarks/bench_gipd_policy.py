@@ -21,7 +21,7 @@ from timing import best_time
 from cmpjax.learn import train as tr
 from cmpjax.methods.gipd import data as gdata
 from cmpjax.methods.gipd import policy as gp
-from cmpjax.primitives import gip
+from cmpjax.primitives import gip, prodmp
 
 
 def _stats(cfg: gp.PolicyConfig) -> gdata.Stats:
@@ -66,7 +66,7 @@ def main():
            "backend": jax.default_backend(), "quick": bool(args.quick), "jax": jax.__version__}
     key = jax.random.PRNGKey(0)
     for head in ("gip", "trajectory"):
-        cfg = gp.PolicyConfig(obs_dim=10, h_o=2, horizon=16, dt=0.1, gip=gip.GIPConfig(n_basis=6, tau=1.5), head=head)
+        cfg = gp.PolicyConfig(obs_dim=10, h_o=2, horizon=16, dt=0.1, gip=gip.GIPConfig(prodmp.ProDMPConfig(n_basis=6, tau=1.5)), head=head)
         pol = gp.init_policy(key, cfg, _stats(cfg))
         res = {"n_params": int(sum(np.size(x) for x in jax.tree_util.tree_leaves(pol.variables)))}
         obs1, b1 = _inputs(cfg, 1, key)

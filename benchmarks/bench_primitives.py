@@ -142,7 +142,7 @@ def main():
     horizons = [16, 64]
     reps = 3 if args.quick else 10
     np_max = args.numpy_max_states or (2 ** 18 if args.quick else 2 ** 22)
-    cfg = gip.GIPConfig(n_basis=args.n_basis, alpha=25.0, tau=TAU)
+    cfg = gip.GIPConfig(prodmp.ProDMPConfig(n_basis=args.n_basis, alpha=25.0, tau=TAU))
     dec = make_jax_decode(cfg)
     dev = jax.devices()[0]
     results = []
@@ -188,8 +188,8 @@ def main():
     print(json.dumps(dict(
         benchmark="primitives", device=dev.device_kind, platform=dev.platform, backend=jax.default_backend(),
         jax_version=jax.__version__, dtype="float32 (JAX) / float64 (NumPy)", quick=args.quick,
-        config=dict(n_basis=cfg.n_basis, alpha=cfg.alpha, alpha_phase=cfg.alpha_phase, tau=cfg.tau,
-                    n_quadrature=(cfg.n_basis + 2) * cfg.n_nodes),
+        config=dict(n_basis=cfg.prodmp.n_basis, alpha=cfg.prodmp.alpha, alpha_phase=cfg.prodmp.alpha_phase,
+                    tau=cfg.prodmp.tau, n_quadrature=(cfg.prodmp.n_basis + 2) * cfg.prodmp.n_nodes),
         baseline="straightforward NumPy decode (same basis, eigh SPD exp), same run",
         gip_decode=results, prodmp_fit=fit_rows), indent=None))
 

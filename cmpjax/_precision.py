@@ -1,13 +1,10 @@
 """Full float32 matmul precision for geometric decoding and fitting.
 
-On NVIDIA GPUs XLA runs float32 matmuls with TF32 passes by default (10-bit mantissa). Measured
-on an H100 (``benchmarks/bench_primitives.py``, float32 JAX vs float64 NumPy): the GIP decode's
-states then differed from the float64 reference by up to 24 % (relative); with full precision by
-3e-4, at 0.88-1.16x the TF32 throughput depending on the batch. In the same run the
-dual-quaternion GP's posterior mean for 300 training poses differed from scikit-learn's by 0.79
-(2e-3 on the CPU). Pose, stiffness, direction and wrench references go to a controller, so the
-primitives and the GP pin full precision; networks keep the backend default. CPU results are
-unchanged.
+On NVIDIA GPUs XLA runs float32 matmuls with TF32 passes by default (10-bit mantissa): the GIP
+decode and the dual-quaternion GP then differ from their float64 references far beyond float32
+round-off, with full precision at nearly the same speed (docs/results/benchmarks.md). Pose,
+stiffness, direction and wrench references go to a controller, so the primitives and the GP pin
+full precision; networks keep the backend default. CPU results are unchanged.
 """
 from __future__ import annotations
 

@@ -131,7 +131,7 @@ def test_progress_speed_rises_with_resistance():
 
 
 def test_release_is_smooth_when_gate_drops():
-    params = adm.make_params("search", a_max=0.5, tau_release=0.05, n_off=10, rho_max=0.02)
+    params = adm.make_params("search", a_max=0.5, tau_release=0.05, n_off=10, rho_max=0.02, v_search=0.01)
     T = TT
     A = np.ones(T); A[500:] = 0.0
     _, o = _run(params, _seq(T, A=A))
@@ -237,8 +237,8 @@ def test_direction_validation():
 
 def test_vmap_over_params_and_modes_no_retrace():
     x = _seq(force=(0, 0, -12.0))
-    ps = [adm.make_params("progress", f_over=10.0), adm.make_params("progress", f_over=20.0),
-          adm.make_params("search")]
+    ps = [adm.make_params("progress", f_over=10.0, v_max=0.02), adm.make_params("progress", f_over=20.0, v_max=0.02),
+          adm.make_params("search", v_max=0.02)]
     batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ps)
 
     @jax.jit

@@ -10,7 +10,7 @@ from cmpjax.control import impedance as imp
 from cmpjax.geometry import cholesky
 from cmpjax.sim import sensing
 from cmpjax.sim.tasks import get_task
-from cmpjax.sim.types import RobotState
+from cmpjax.control.robot_state import RobotState
 
 
 def _spd(rng, n, batch=(), cond=1e3):

@@ -10,7 +10,7 @@ from cmpjax.control import energy_tank as et
 
 def _run(params, E0, xdot, F_e, sigma2):
     """Scan the tank over (T, ..., M) inputs; returns the stacked outputs."""
-    inputs = et.TankInputs(xdot=jnp.asarray(xdot), F_e=jnp.asarray(F_e), sigma2=jnp.asarray(sigma2))
+    inputs = et.Inputs(xdot=jnp.asarray(xdot), F_e=jnp.asarray(F_e), sigma2=jnp.asarray(sigma2))
     _, out = jax.lax.scan(lambda s, u: et.step(params, s, u), et.init(params, E0), inputs)
     return out
 
@@ -174,7 +174,7 @@ def test_via_point_inserted_into_kmp_is_eq17(x64):
 def test_invalid_input_holds_and_no_nan():
     p = et.make_params(6)
     st = et.init(p, jnp.full(6, 0.7))
-    bad = et.TankInputs(xdot=jnp.array([jnp.nan, 0, 0, 0, 0, 0.0]), F_e=jnp.full(6, jnp.inf), sigma2=jnp.ones(6))
+    bad = et.Inputs(xdot=jnp.array([jnp.nan, 0, 0, 0, 0, 0.0]), F_e=jnp.full(6, jnp.inf), sigma2=jnp.ones(6))
     st2, out = et.step(p, st, bad)
     np.testing.assert_allclose(st2.E, 0.7)
     assert not bool(out.valid)
@@ -190,7 +190,7 @@ def test_shapes_and_bad_input():
         et.make_params(6, variance_map="cubic")
     p = et.make_params(6)
     with pytest.raises(ValueError, match="xdot"):
-        et.step(p, et.init(p), et.TankInputs(xdot=jnp.zeros(5), F_e=jnp.zeros(6), sigma2=jnp.zeros(6)))
+        et.step(p, et.init(p), et.Inputs(xdot=jnp.zeros(5), F_e=jnp.zeros(6), sigma2=jnp.zeros(6)))
 
 
 def test_jit_vmap_over_params_no_retrace():
@@ -200,9 +200,9 @@ def test_jit_vmap_over_params_no_retrace():
     @jax.jit
     @chex.assert_max_traces(n=1)
     def f(params, E, u):
-        return jax.vmap(et.step, in_axes=(0, 0, None))(params, et.TankState(E=E), u)
+        return jax.vmap(et.step, in_axes=(0, 0, None))(params, et.State(E=E), u)
 
-    u = et.TankInputs(xdot=jnp.ones(6), F_e=jnp.ones(6), sigma2=jnp.ones(6))
+    u = et.Inputs(xdot=jnp.ones(6), F_e=jnp.ones(6), sigma2=jnp.ones(6))
     st, _ = f(ps, jnp.zeros((2, 6)), u)
     st, _ = f(ps, st.E, u)
     assert st.E.shape == (2, 6)

@@ -39,12 +39,13 @@ def _script(name):
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
-    d = experiment.main("boxflip", ["--out", str(out), *BASE], config_dir=ROOT / "configs" / "gipd")
+    d = experiment.main("boxflip", ["--out", str(out), *BASE])
     return Path(d)
 
 
 def test_outputs_written(run_dir):
-    for name in ("config.yaml", "stages.json", "metrics.json", "tables.md", "log.txt", "fig4_gipd_rollout.png"):
+    for name in ("config.yaml", "stages.json", "metrics.json", "tables.md", "log.txt", "fig4_gipd_rollout.png",
+                 "fig_success.png"):
         assert (run_dir / name).is_file(), name
     m = json.loads((run_dir / "metrics.json").read_text())
     assert m["backend"] == "mujoco" and m["task"] == "boxflip"
@@ -56,6 +57,38 @@ def test_outputs_written(run_dir):
     md = (run_dir / "tables.md").read_text()
     assert "Table II" in md and "Table III" in md and "Table IV" in md
     assert len(re.findall(r"\d/2 \[\d\.\d\d, \d\.\d\d\]", md)) == 6  # k/n [Wilson 95%] per cell
+
+
+def test_every_registered_method_trains_and_evaluates(run_dir):
+    from cmpjax.methods import METHODS
+    m = json.loads((run_dir / "metrics.json").read_text())
+    for name in METHODS.names(paper="gipd"):
+        assert name in m["train"] and name in m["select"], name
+        assert all(name in m["eval"][c] for c in ("nominal", "challenging")), name
+        assert (run_dir / "data" / f"policy_{name}").is_dir(), name
+
+
+def test_results_unchanged_by_the_harness_move(run_dir):
+    """The same tiny run before the experiment harness (commit e7503e5, dict configs, string
+    dispatch; its outputs in tests/data/gipd_tiny_golden.json) and now: the same trained weights
+    and the same per-trial outcomes and trajectories."""
+    import glob
+    import jax
+    import numpy as np
+    from cmpjax.io import checkpoints
+    from cmpjax.methods.gipd.episodes import Episodes
+    golden = json.loads((ROOT / "tests" / "data" / "gipd_tiny_golden.json").read_text())
+    for name, g in golden["eval"].items():
+        eps = Episodes.load(run_dir / "data" / name)
+        assert eps.success.astype(int).tolist() == g["success"], name
+        np.testing.assert_allclose(float(np.asarray(eps.tcp_pos, np.float64).sum()), g["tcp_pos_sum"], rtol=1e-6)
+    for m, g in golden["weights"].items():
+        leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(
+            checkpoints.restore(str(run_dir / "data" / f"policy_{m}"))[0]["variables"])]
+        assert len(leaves) == g["n"], m
+        np.testing.assert_allclose([sum(x.sum() for x in leaves), sum((x ** 2).sum() for x in leaves)],
+                                   [g["sum"], g["sumsq"]], rtol=1e-6, err_msg=m)
+    assert json.loads((run_dir / "metrics.json").read_text())["eval"] == golden["metrics"]
 
 
 def test_checkpoint_selection(run_dir):
@@ -100,15 +133,15 @@ def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
 
 def test_resume_reuses_stages(run_dir, capsys):
     before = json.loads((run_dir / "stages.json").read_text())
-    experiment.main("boxflip", ["--resume", str(run_dir)], config_dir=ROOT / "configs" / "gipd")
+    experiment.main("boxflip", ["--resume", str(run_dir)])
     out = capsys.readouterr().out
-    assert out.count("[resume]") == len(before)
+    assert out.count("done earlier, reusing its outputs") == len(before)
     assert json.loads((run_dir / "stages.json").read_text()) == before
 
 
 def test_resume_refuses_changed_config(run_dir):
     with pytest.raises(ValueError, match="saved config"):
-        experiment.main("boxflip", ["--resume", str(run_dir), "seed=5"], config_dir=ROOT / "configs" / "gipd")
+        experiment.main("boxflip", ["--resume", str(run_dir), "seed=5"])
 
 
 def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
@@ -122,7 +155,7 @@ def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
     from cmpjax.methods.gipd import policy as gpolicy
     from cmpjax.methods.gipd.merge import merge_runs
     dp = Path(experiment.main("boxflip", ["--out", str(tmp_path / "dp"), "--reuse-data", str(run_dir), *TINY,
-                                          "eval.methods=[dp]"], config_dir=ROOT / "configs" / "gipd"))
+                                          "eval.methods=[dp]"]))
     full = json.loads((run_dir / "metrics.json").read_text())
     a = jax.tree_util.tree_leaves(gpolicy.load_policy(str(run_dir / "data" / "policy_dp"))[0].variables)
     b = jax.tree_util.tree_leaves(gpolicy.load_policy(str(dp / "data" / "policy_dp"))[0].variables)
@@ -155,21 +188,21 @@ def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
 
 
 def test_bad_input_is_named(tmp_path):
-    with pytest.raises(ValueError, match="unknown config key 'train.step'"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "train.step=3"], config_dir=ROOT / "configs" / "gipd")
-    with pytest.raises(FileNotFoundError, match="nope.yaml"):
-        experiment.main("boxflip", ["--config", str(tmp_path / "nope.yaml")], config_dir=ROOT / "configs" / "gipd")
-    with pytest.raises(ValueError, match="task must be one of"):
+    from cmpjax.harness.config import ConfigError
+    with pytest.raises(ConfigError, match="unknown config key 'train.step'"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "train.step=3"])
+    with pytest.raises(ConfigError, match="config file not found.*nope.yaml"):
+        experiment.main("boxflip", ["--config", str(tmp_path / "nope.yaml")])
+    with pytest.raises(ValueError, match="unknown task 'boxflipp'; known: boxflip, boxflip_fr3"):
         experiment.main("boxflipp", [])
     with pytest.raises(ValueError, match="exclude each other"):
         experiment.main("boxflip", ["--resume", str(tmp_path), "--reuse-data", str(tmp_path)])
     with pytest.raises(FileNotFoundError, match="--reuse-data: no run folder"):
         experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(tmp_path / "nope")])
-    with pytest.raises(ValueError, match="policy.chain_rates must be one of"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "policy.chain_rates=velocity"],
-                        config_dir=ROOT / "configs" / "gipd")
-    with pytest.raises(ValueError, match="policy.anchor must be one of"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "policy.anchor=tcp"], config_dir=ROOT / "configs" / "gipd")
+    with pytest.raises(ConfigError, match="'policy.chain_rates' .* must be one of 'pose', 'all'"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "policy.chain_rates=velocity"])
+    with pytest.raises(ConfigError, match="'policy.anchor' .* must be one of 'reference', 'measured'"):
+        experiment.main("boxflip", ["--out", str(tmp_path), "policy.anchor=tcp"])
 
 
 def test_tour_notebook_runs(run_dir):
@@ -193,11 +226,10 @@ def test_sweep_cli_over_trained_run(run_dir):
     expert, then --resume reuses both batches; outputs are well-formed and counted right."""
     from cmpjax.methods.gipd import sweep
 
-    cfg_dir = ROOT / "configs" / "sweep"
     args = [f"run={run_dir}", "grid.object_mass_scale=[1,5]", "methods=[gipd,expert]", "seeds=[0]", "trials=2"]
-    d = Path(sweep.main(args, config_dir=cfg_dir))
+    d = Path(sweep.main(args))
     assert d.parent == run_dir / "sweeps"
-    for name in ("sweep.md", "sweep.json", "sweep.png", "sweep_config.yaml", "stages.json", "log.txt"):
+    for name in ("sweep.md", "sweep.json", "sweep.png", "config.yaml", "stages.json", "log.txt"):
         assert (d / name).is_file(), name
     res = json.loads((d / "sweep.json").read_text())
     assert [c["object_mass_scale"] for c in res["cells"]] == [1, 5]
@@ -207,18 +239,24 @@ def test_sweep_cli_over_trained_run(run_dir):
     assert sum(map(sum, out["success"][0])) == next(r["k"] for r in res["rows"]
                                                       if r["method"] == "expert" and r["object_mass_scale"] == 1)
     assert len(re.findall(r"\d/2 \[\d\.\d\d, \d\.\d\d\]", (d / "sweep.md").read_text())) == 4
-    sweep.main(["--resume", str(d), f"run={run_dir}"], config_dir=cfg_dir)
-    assert (d / "log.txt").read_text().count("[resume]") == 2
+    sweep.main(["--resume", str(d), f"run={run_dir}"])
+    assert (d / "log.txt").read_text().count("done earlier, reusing its outputs") == 2
     with pytest.raises(ValueError, match="unknown config key .grid.mass."):
-        sweep.main([f"run={run_dir}", "grid.mass=[1]"], config_dir=cfg_dir)
+        sweep.main([f"run={run_dir}", "grid.mass=[1]"])
+
+
+def _context(run_dir, **changes):
+    """The pipeline Context of the module's run, its saved config updated with dotted ``changes``."""
+    from cmpjax.harness import config as hconfig
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.config import GIPDConfig
+    cfg = hconfig.updated(hconfig.load_saved(GIPDConfig, run_dir / "config.yaml"), changes)
+    return pipeline.Context(cfg, str(run_dir), log=lambda m: None)
 
 
 def test_unknown_method_is_named(run_dir):
-    from cmpjax.io import config as config_io
     from cmpjax.methods.gipd import pipeline
-    from cmpjax.methods.gipd.defaults import DEFAULTS
-    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(str(run_dir / "config.yaml")))
-    ctx = pipeline.Context(cfg, str(run_dir), print)
+    ctx = _context(run_dir)
     with pytest.raises(ValueError, match="unknown method 'bc'"):
         pipeline.method_policy(ctx, "bc", 2, model=object())
     with pytest.raises(ValueError, match="unknown method 'bc'"):
@@ -228,18 +266,12 @@ def test_unknown_method_is_named(run_dir):
 def test_sampling_steps_are_an_execution_setting(run_dir):
     """``policy.ddim_steps`` of the run's config (not the value saved with the weights) sets every
     method's reverse steps at execution, so experiments/gipd_checkpoints.py can override it."""
-    import copy
     import jax
     import numpy as np
-    from cmpjax.io import config as config_io
     from cmpjax.methods.gipd import pipeline
-    from cmpjax.methods.gipd.defaults import DEFAULTS
-    cfg = config_io.merge(DEFAULTS, config_io.load_yaml(str(run_dir / "config.yaml")))
     plans = {}
     for steps in (1, 2):
-        c = copy.deepcopy(cfg)
-        c["policy"]["ddim_steps"] = steps
-        ctx = pipeline.Context(c, str(run_dir), print)
+        ctx = _context(run_dir, **{"policy.ddim_steps": steps})
         be = ctx.backend("nominal")
         obs0 = be.observe(be.reset(ctx.task.sample_physics(jax.random.PRNGKey(0), 2, "nominal")))
         for method in ("gipd", "dp"):
@@ -255,9 +287,8 @@ def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
     split seed two train seeds validate on the same windows, another split seed on other ones, and
     by default the split follows ``train_seed`` as before. Training itself is cut off at tr.train."""
     import numpy as np
-    from cmpjax.io import config as config_io
+    from cmpjax.learn import train as tr
     from cmpjax.methods.gipd import pipeline
-    from cmpjax.methods.gipd.defaults import DEFAULTS
 
     class Captured(Exception):
         pass
@@ -265,14 +296,12 @@ def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
     def capture(loss, variables, train_data, cfg, val_data=None, **kw):
         raise Captured(np.asarray(val_data["hist"] if isinstance(val_data, dict) else val_data.obs))
 
-    monkeypatch.setattr(pipeline.tr, "train", capture)
-    saved = config_io.load_yaml(run_dir / "config.yaml")
+    monkeypatch.setattr(tr, "train", capture)
 
     def val_windows(method, **seeds):
-        cfg = config_io.merge(DEFAULTS, {**saved, **seeds})
-        ctx = pipeline.Context(cfg, str(run_dir), log=lambda m: None)
+        ctx = _context(run_dir, **seeds)
         with pytest.raises(Captured) as e:
-            pipeline.stage_train_acp(ctx) if method == "acp" else pipeline.stage_train_diffusion(ctx, method)
+            pipeline.method_impl(method).train(ctx)
         return e.value.args[0]
 
     for method in ("dp", "acp"):
@@ -293,16 +322,15 @@ def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp
     depends on, and settings that cannot work, are refused up front."""
     import jax
     import numpy as np
+    from cmpjax.harness import config as hconfig
     from cmpjax.io import checkpoints
-    from cmpjax.io import config as config_io
     from cmpjax.methods.gipd import pipeline
-    from cmpjax.methods.gipd.defaults import DEFAULTS
     args = ["--reuse-data", str(run_dir), *TINY, "train_seed=7", "eval.methods=[dp]", "select.restarts=2",
             "select.accept=1.0", "eval.plot=false"]
-    new = Path(experiment.main("boxflip", ["--out", str(tmp_path), *args], config_dir=ROOT / "configs" / "gipd"))
+    new = Path(experiment.main("boxflip", ["--out", str(tmp_path), *args]))
     log = (new / "log.txt").read_text()
     for stage in pipeline.DATA_STAGES:
-        assert f"[resume] stage {stage!r} already done" in log
+        assert f"{stage}: done earlier, reusing its outputs" in log
     for name in ("demos.npz", "labels.npz", "replay.npz", "curriculum_labels.npz", "timing_models.npz"):
         assert (new / "data" / name).read_bytes() == (run_dir / "data" / name).read_bytes(), name
     m = json.loads((new / "metrics.json").read_text())
@@ -321,13 +349,12 @@ def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp
     assert not same(leaves(new, "dp", 12), leaves(run_dir, "dp", 12))    # train_seed 7, not 0
     chosen = pipeline.restart_tag("dp", sel["selected_restart"])
     assert same(leaves(new, chosen, sel["selected_step"]), policy())
-    experiment.main("boxflip", ["--resume", str(new)], config_dir=ROOT / "configs" / "gipd")
+    experiment.main("boxflip", ["--resume", str(new)])
     assert json.loads((new / "stages.json").read_text()) == stages
     # restart 1 stage by stage (the tiny DP may pass both its validation worlds, ending the loop above)
-    ctx = pipeline.Context(config_io.merge(DEFAULTS, config_io.load_yaml(new / "config.yaml")), str(new),
-                           log=lambda m: None)
+    ctx = _context(new)
     if n_done == 1:
-        pipeline.stage_train_diffusion(ctx, "dp", 1)
+        pipeline.method_impl("dp").train(ctx, 1)
     assert any(not np.allclose(x, y) for x, y in zip(leaves(new, "dp", 12), leaves(new, "dp_r1", 12)))
     before = policy()
     kept = pipeline.stage_select(ctx, "dp", 1, incumbent=10 ** 6)
@@ -335,7 +362,7 @@ def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp
     won = pipeline.stage_select(ctx, "dp", 1, incumbent=-1)
     assert won["saved"] and same(leaves(new, "dp_r1", won["selected_step"]), policy())
     # select.trials=0 (the full preset's setting): no selection, the final weights stay, the report says so
-    cfg0 = config_io.merge(ctx.cfg, {"select": {"trials": 0, "restarts": 1}})
+    cfg0 = hconfig.updated(ctx.cfg, {"select.trials": 0, "select.restarts": 1})
     before = policy()
     unselected = pipeline.stage_select(pipeline.Context(cfg0, str(new), log=lambda m: None), "dp")
     assert unselected == {"n": 0, "selected_step": None, "candidates": {}} and same(policy(), before)
@@ -345,14 +372,12 @@ def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp
     md = pipeline.render_report(str(report), cfg0, info, dict(m, select={"dp": unselected}), None)
     assert "| DP | - | final |" in md
     with pytest.raises(ValueError, match="needs select.trials > 0"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "select.restarts=2", "select.trials=0"],
-                        config_dir=ROOT / "configs" / "gipd")
+        experiment.main("boxflip", ["--out", str(tmp_path), "select.restarts=2", "select.trials=0"])
     with pytest.raises(ValueError, match="select.accept is a success fraction"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "select.accept=2"], config_dir=ROOT / "configs" / "gipd")
+        experiment.main("boxflip", ["--out", str(tmp_path), "select.accept=2"])
     n_runs = len(list((tmp_path / "gipd_boxflip").iterdir()))
     with pytest.raises(ValueError, match=r"differs in \['seed'\]"):
-        experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY, "seed=3"],
-                        config_dir=ROOT / "configs" / "gipd")
+        experiment.main("boxflip", ["--out", str(tmp_path), "--reuse-data", str(run_dir), *TINY, "seed=3"])
     assert len(list((tmp_path / "gipd_boxflip").iterdir())) == n_runs   # no run folder made
 
 
@@ -360,10 +385,12 @@ def test_restart_loop_follows_the_validation_scores(monkeypatch):
     """train_and_select with scripted validation scores (10 worlds, accept 0.5, up to 3 trainings):
     it trains again only while the best so far is below 5, passes the incumbent to each restart's
     selection, and reports the last training whose selection was saved as the policy."""
+    import types
     from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.config import SelectConfig
 
     class Ctx:
-        cfg = {"select": {"trials": 10, "candidates": 3, "restarts": 3, "accept": 0.5}}
+        cfg = types.SimpleNamespace(select=SelectConfig(trials=10, candidates=3, restarts=3, accept=0.5))
         log = staticmethod(lambda m: None)
 
     def run(scores):
@@ -375,7 +402,7 @@ def test_restart_loop_follows_the_validation_scores(monkeypatch):
             return {"n": 10, "selected_step": 6, "candidates": {"6": b}, "best": b,
                     "saved": restart == 0 or b > incumbent}
 
-        monkeypatch.setattr(pipeline, "stage_train_diffusion", lambda ctx, m, r=0: {"restart": r})
+        monkeypatch.setattr(pipeline, "method_impl", lambda m: types.SimpleNamespace(train=lambda ctx, r=0: {"restart": r}))
         monkeypatch.setattr(pipeline, "stage_select", select)
         train, sel = pipeline.train_and_select(Ctx(), "dp", lambda name, fn: names.append(name) or fn())
         return names, incumbents, sel

@@ -10,10 +10,10 @@ from cmpjax.learn import train as tr
 from cmpjax.methods.gipd import data as gdata
 from cmpjax.methods.gipd import labels
 from cmpjax.methods.gipd import policy as gp
-from cmpjax.primitives import gip
+from cmpjax.primitives import gip, prodmp
 
 DT, H, T_EP, H_O = 0.1, 8, 24, 2
-GCFG = gip.GIPConfig(n_basis=6, tau=(H - 1) * DT)
+GCFG = gip.GIPConfig(prodmp.ProDMPConfig(n_basis=6, tau=(H - 1) * DT))
 _targets = jax.jit(lambda p, q, K, n: labels.horizon_targets(p, q, K, n, DT, H, stride=2, config=GCFG))
 
 

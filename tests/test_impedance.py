@@ -11,7 +11,7 @@ from cmpjax.control import impedance as imp
 from cmpjax.sim import robots, rollout as ro
 from cmpjax.sim.backends import make_backend
 from cmpjax.sim.tasks.base import FreeSpaceTask
-from cmpjax.sim.types import RobotState
+from cmpjax.control.robot_state import RobotState
 
 torque = jax.jit(imp.impedance_torque)   # one compile per signature instead of op-by-op dispatch
 

@@ -65,7 +65,7 @@ def _simulate(steps, K_o, tau_ext_joint=None, body_wrench=None, body="b6", seed=
         tau = d.ctrl.copy()
         mujoco.mj_step(m, d)
         M, bias, qd = measure()
-        state, r = step(state, obs.ObserverInputs(mass=M, bias=bias, qd=qd, tau_prev=tau))
+        state, r = step(state, obs.Inputs(mass=M, bias=bias, qd=qd, tau_prev=tau))
         rs.append(np.asarray(r)); truth.append(ext); jacs.append(J)
     return np.array(rs), np.array(truth), np.array(jacs), m.opt.timestep
 
@@ -113,8 +113,8 @@ def test_wrench_estimate_is_pseudo_inverse(x64):
 def test_invalid_measurement_holds():
     p = obs.make_params(10.0, 0.01, n=2)
     st = obs.init(p, jnp.eye(2), jnp.zeros(2), jnp.zeros(2))
-    st, r1 = obs.step(p, st, obs.ObserverInputs(mass=jnp.eye(2), bias=jnp.zeros(2), qd=jnp.ones(2), tau_prev=jnp.zeros(2)))
-    st2, r2 = obs.step(p, st, obs.ObserverInputs(mass=jnp.eye(2), bias=jnp.zeros(2), qd=jnp.array([jnp.nan, 0.0]),
+    st, r1 = obs.step(p, st, obs.Inputs(mass=jnp.eye(2), bias=jnp.zeros(2), qd=jnp.ones(2), tau_prev=jnp.zeros(2)))
+    st2, r2 = obs.step(p, st, obs.Inputs(mass=jnp.eye(2), bias=jnp.zeros(2), qd=jnp.array([jnp.nan, 0.0]),
                                                  tau_prev=jnp.zeros(2)))
     np.testing.assert_allclose(r2, r1)
     assert np.all(np.isfinite(np.asarray(st2.integral)))

@@ -8,9 +8,9 @@ import scipy.linalg as sla
 from scipy.spatial.transform import Rotation
 
 from cmpjax._precision import matmul_precisions
-from cmpjax.primitives import gip
+from cmpjax.primitives import gip, prodmp
 
-CFG = gip.GIPConfig(n_basis=6, tau=1.6)
+CFG = gip.GIPConfig(prodmp.ProDMPConfig(n_basis=6, tau=1.6))
 N = CFG.n_params
 # jitted once per dtype/shape and shared by the tests (keeps the suite fast)
 decode = jax.jit(gip.decode, static_argnums=3)
@@ -168,7 +168,7 @@ def test_decode_and_fit_pin_full_matmul_precision(rng):
     """GPU TF32 matmuls put the decode 24 % off its float64 reference (H100 benchmark); every
     matmul of decode and fit must carry Precision.HIGHEST, whatever the caller's default."""
     b, P = _boundary(rng), _params(rng)
-    times = jnp.linspace(0.0, CFG.tau, 8)
+    times = jnp.linspace(0.0, CFG.prodmp.tau, 8)
     with jax.default_matmul_precision("bfloat16"):
         for fn, arg in ((lambda P: gip.decode(P, b, times, CFG), P),
                         (lambda tr: gip.fit(tr, b, times, CFG), gip.decode(P, b, times, CFG))):

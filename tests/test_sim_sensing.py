@@ -10,7 +10,7 @@ from cmpjax.sim import robots, rollout as ro, sensing
 from cmpjax.sim.backends import make_backend
 from cmpjax.sim.backends.common import external_torque
 from cmpjax.sim.tasks.base import FreeSpaceTask
-from cmpjax.sim.types import RobotState
+from cmpjax.control.robot_state import RobotState
 
 
 def test_fr3_wrench_recovered_from_applied_tcp_wrench(x64, rng):

@@ -78,19 +78,19 @@ def test_padded_size_and_shard_errors():
 
 
 _SHARDED = textwrap.dedent("""
-    import copy, json, sys, tempfile
+    import dataclasses, json, sys, tempfile
     import jax, numpy as np
+    from cmpjax.harness import config as hconfig
     from cmpjax.methods.gipd import sweep
-    from cmpjax.methods.gipd.defaults import DEFAULTS
+    from cmpjax.methods.gipd.config import GIPDConfig, SweepConfig
     assert jax.device_count() == 4, jax.devices()
-    cfg = copy.deepcopy(DEFAULTS); cfg.update(backend="mjx", episode_s=1.2)
-    scfg = copy.deepcopy(sweep.DEFAULTS)
-    scfg.update(methods=["expert"], seeds=[0], trials=1, backend="mjx")
-    scfg["grid"]["object_mass_scale"] = [1, 3, 5]
-    cells = sweep.grid_cells(scfg)[0]
+    cfg = hconfig.parse(GIPDConfig, None, ["backend=mjx", "episode_s=1.2"])
+    scfg0 = hconfig.parse(SweepConfig, None, ["methods=[expert]", "seeds=[0]", "trials=1", "backend=mjx",
+                                               "grid.object_mass_scale=[1,3,5]"])
+    cells = sweep.grid_cells(scfg0)[0]
     out = {}
     for shard in (True, False):
-        scfg["shard"] = shard
+        scfg = dataclasses.replace(scfg0, shard=shard)
         ctx = sweep.make_context(cfg, scfg, tempfile.mkdtemp(), lambda m: None)
         eps, n = sweep.rollout_cells(ctx, "expert", "nominal", cells, [0], 1)
         out[str(shard)] = dict(n=n, worlds=eps.n, success=eps.success[:n].tolist(),

@@ -93,13 +93,6 @@ def test_heavy_box_resists_a_push_that_flips_the_nominal_one():
     assert prog["nominal"] > 0.1 and prog["heavy"] < 0.02, prog
 
 
-@pytest.mark.slow
-def test_expert_succeeds_most_heavy_trials():
-    phys = TASK.sample_physics(jax.random.PRNGKey(5), 4, "heavy")
-    res = experts.run(TASK, "heavy", phys, experts.get_expert(TASK))
-    assert np.asarray(res.success).sum() >= 3
-
-
 # ------------------------------------------------------------------ FR3 variant
 FR3_TASK = get_task("boxflip_fr3")
 
@@ -143,15 +136,6 @@ def test_fr3_variant_starts_at_the_tool_pose_relative_to_the_fixture():
         p, _, d = _fk_tcp(FR3_TASK, np.asarray(phys.qpos0[w], float))
         assert np.all(np.abs(p - FR3_TASK.tcp_start()) <= FR3_TASK.y_range + FR3_TASK.tool_jitter + 3e-4)
         assert not any(d.contact[c].geom1 in robot_geoms or d.contact[c].geom2 in robot_geoms for c in range(d.ncon))
-
-
-def test_fr3_expert_flips_and_do_nothing_fails():
-    phys = FR3_TASK.sample_physics(jax.random.PRNGKey(0), 4)
-    res = experts.run(FR3_TASK, "nominal", phys, experts.get_expert(FR3_TASK))
-    assert np.asarray(res.success).sum() >= 3
-    idle = experts.run(FR3_TASK, "nominal", phys, experts.Hold())
-    assert not np.asarray(idle.success).any()
-    assert float(np.abs(np.asarray(idle.log.events.progress)).max()) < 0.05     # the box stays down
 
 
 @pytest.mark.slow

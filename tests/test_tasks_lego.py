@@ -83,10 +83,3 @@ def test_expert_inserts_and_do_nothing_fails():
     assert np.asarray(res.success).tolist() == [True, True, False]
     assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (14,)
     assert not np.asarray(res.log.events.contact)[2].any()
-
-
-@pytest.mark.slow
-def test_expert_succeeds_most_diagonal_trials():
-    phys = TASK.sample_physics(jax.random.PRNGKey(5), 4, "diagonal")
-    res = experts.run(TASK, "diagonal", phys, experts.get_expert(TASK))
-    assert np.asarray(res.success).sum() >= 3

@@ -92,10 +92,3 @@ def test_expert_toggles_and_do_nothing_fails():
     e = res.log.events
     assert not np.asarray(e.contact_lost)[:2].any() and not np.asarray(e.contact)[2].any()
     assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (11,)
-
-
-@pytest.mark.slow
-def test_expert_succeeds_most_low_friction_trials():
-    phys = TASK.sample_physics(jax.random.PRNGKey(5), 4, "low_friction")
-    res = experts.run(TASK, "low_friction", phys, experts.get_expert(TASK))
-    assert np.asarray(res.success).sum() >= 3

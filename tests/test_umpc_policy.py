@@ -6,6 +6,7 @@ import pytest
 from cmpjax.control import exploration as ex
 from cmpjax.methods.umpc_art import policy as pol
 from cmpjax.primitives import cartesian_dmp as cdmp
+from cmpjax.primitives import dmp
 from cmpjax.primitives import wrench_dmp
 
 DT = 0.02
@@ -14,7 +15,7 @@ S = pol.Stage
 
 @pytest.fixture(scope="module")
 def params():
-    cfg = cdmp.CartesianDMPConfig(n_basis=8)
+    cfg = cdmp.CartesianDMPConfig(dmp.DMPConfig(n_basis=8))
     T = 101
     s = np.linspace(0, 1, T)[:, None]
     p = np.array([0.4, 0.0, 0.2]) + s * np.array([0.0, 0.0, -0.1])

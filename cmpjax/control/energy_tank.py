@@ -39,7 +39,7 @@ VARIANCE_MAPS = ("linear", "log")
 
 
 @struct.dataclass
-class TankParams:
+class Params:
     """Hyperparameters of ``M`` DoF-specific tanks; every array has shape ``(..., M)``.
 
     Attributes:
@@ -85,8 +85,8 @@ def make_params(
     dt=1e-3,
     variance_map: str = "linear",
     dtype=None,
-) -> TankParams:
-    """Build :class:`TankParams`, broadcasting scalars to ``(n_dof,)``.
+) -> Params:
+    """Build :class:`Params`, broadcasting scalars to ``(n_dof,)``.
 
     Defaults are the fixed-pose experiment of Energy tanks Sec. V-A (``E_max = 1``, ``E* = 0.5``,
     ``P_d in [0.01, 0.5]``, ``sigma2 in [0.01, 1]``, ``K_P = diag(1000 x3, 100 x3)``) and
@@ -117,7 +117,7 @@ def make_params(
     if not float(dt) > 0 or not 0.0 <= float(dissipation_floor) <= 1.0:
         raise ValueError(f"need dt > 0 and 0 <= dissipation_floor <= 1, got dt={dt}, "
                          f"dissipation_floor={dissipation_floor}")
-    return TankParams(**p, h_th=jnp.asarray(h_th, dtype), dissipation_floor=jnp.asarray(dissipation_floor, dtype),
+    return Params(**p, h_th=jnp.asarray(h_th, dtype), dissipation_floor=jnp.asarray(dissipation_floor, dtype),
                       dt=jnp.asarray(dt, dtype), variance_map=variance_map)
 
 
@@ -129,14 +129,14 @@ def _dof_vector(name, v, n_dof, dtype):
 
 
 @struct.dataclass
-class TankState:
+class State:
     """Tank energies ``E`` (J), shape ``(..., M)``."""
 
     E: jnp.ndarray
 
 
 @struct.dataclass
-class TankInputs:
+class Inputs:
     """One control tick's inputs; each ``(..., M)``.
 
     Attributes:
@@ -151,7 +151,7 @@ class TankInputs:
 
 
 @struct.dataclass
-class TankOutputs:
+class Outputs:
     """Per-tick outputs, each ``(..., M)`` except ``valid`` ``(...)``.
 
     Attributes:
@@ -171,20 +171,20 @@ class TankOutputs:
     valid: jnp.ndarray
 
 
-def init(params: TankParams, E0: Optional[jnp.ndarray] = None) -> TankState:
+def init(params: Params, E0: Optional[jnp.ndarray] = None) -> State:
     """Empty tanks (``E = 0``), or ``E0`` clipped to ``[0, E_max]``; shape ``(..., M)``."""
     if E0 is None:
-        return TankState(E=jnp.zeros_like(params.E_max))
+        return State(E=jnp.zeros_like(params.E_max))
     E0 = trailing("E0", E0, params.E_max.shape[-1:])
-    return TankState(E=jnp.clip(E0, 0.0, params.E_max))
+    return State(E=jnp.clip(E0, 0.0, params.E_max))
 
 
-def interaction_ratio(params: TankParams, E: jnp.ndarray) -> jnp.ndarray:
+def interaction_ratio(params: Params, E: jnp.ndarray) -> jnp.ndarray:
     """Interaction ratio ``h`` from tank energy, Energy tanks eq. 4; ``(..., M)`` in ``[0, 1]``."""
     return jnp.clip((E - params.E_star) / (params.E_max - params.E_star), 0.0, 1.0)
 
 
-def dissipation(params: TankParams, sigma2: jnp.ndarray) -> jnp.ndarray:
+def dissipation(params: Params, sigma2: jnp.ndarray) -> jnp.ndarray:
     """Uncertainty-aware dissipation rate ``P_d`` (W), Energy tanks eq. 15 (reconstruction).
 
     ``P_d = P_d_min + (P_d_max - P_d_min) * clip(u, 0, 1)`` with
@@ -205,12 +205,12 @@ def dissipation(params: TankParams, sigma2: jnp.ndarray) -> jnp.ndarray:
     return params.P_d_min + (params.P_d_max - params.P_d_min) * jnp.clip(u, 0.0, 1.0)
 
 
-def stiffness(params: TankParams, h: jnp.ndarray) -> jnp.ndarray:
+def stiffness(params: Params, h: jnp.ndarray) -> jnp.ndarray:
     """Variable stiffness ``K = K_P (1 - h) + K_min h``, Energy tanks eq. 16 (reconstruction); ``(..., M)``."""
     return params.K_P * (1.0 - h) + params.K_min * h
 
 
-def step(params: TankParams, state: TankState, inputs: TankInputs) -> tuple[TankState, TankOutputs]:
+def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
     """Advance every DoF tank by one control tick ``dt`` (Energy tanks eqs. 2-4, 14-16, Algorithm 1).
 
     ``h`` in the tank derivative is the ratio at the start of the tick; the outputs' ``h``, ``K`` and
@@ -235,9 +235,9 @@ def step(params: TankParams, state: TankState, inputs: TankInputs) -> tuple[Tank
     E_new = jnp.where(finite, E_new, E)
 
     h_new = interaction_ratio(params, E_new)                            # eq. 4
-    out = TankOutputs(E=E_new, h=h_new, K=stiffness(params, h_new), P_in=P_in, P_out=P_out, P_d=P_d,
+    out = Outputs(E=E_new, h=h_new, K=stiffness(params, h_new), P_in=P_in, P_out=P_out, P_d=P_d,
                       trigger=h_new >= params.h_th, valid=jnp.all(finite, axis=-1))
-    return TankState(E=E_new), out
+    return State(E=E_new), out
 
 
 @struct.dataclass
@@ -257,7 +257,7 @@ class ViaPointEvent:
     valid: jnp.ndarray
 
 
-def via_point_event(s_t, x_t, out: TankOutputs) -> ViaPointEvent:
+def via_point_event(s_t, x_t, out: Outputs) -> ViaPointEvent:
     """Via-point data for the DoFs whose tank triggered this tick (``out.trigger``, Algorithm 1)."""
     x_t = trailing("x_t", x_t, out.trigger.shape[-1:])
     mask = out.trigger & out.valid[..., None]

@@ -22,7 +22,7 @@ from flax import struct
 
 from cmpjax._checks import trailing
 from cmpjax.geometry import cholesky, quaternion, spd
-from cmpjax.sim.types import RobotState
+from cmpjax.control.robot_state import RobotState
 
 
 @struct.dataclass

@@ -29,15 +29,15 @@ from cmpjax._checks import trailing
 
 
 @struct.dataclass
-class ObserverParams:
+class Params:
     """Observer gains ``K_o`` (1/s), shape ``(..., n)`` (the diagonal of eq. 8's gain), and tick ``dt`` (s)."""
 
     K_o: jnp.ndarray
     dt: jnp.ndarray
 
 
-def make_params(K_o, dt, n: int | None = None) -> ObserverParams:
-    """Build :class:`ObserverParams`; a scalar ``K_o`` is broadcast to ``(n,)``.
+def make_params(K_o, dt, n: int | None = None) -> Params:
+    """Build :class:`Params`; a scalar ``K_o`` is broadcast to ``(n,)``.
 
     Raises:
       ValueError: non-positive ``dt`` or gain, or ``K_o dt >= 2`` (the discrete residual would diverge).
@@ -49,11 +49,11 @@ def make_params(K_o, dt, n: int | None = None) -> ObserverParams:
         K_o = jnp.full((n,), K_o)
     if not float(dt) > 0 or not bool(jnp.all(K_o > 0)) or not bool(jnp.all(K_o * dt < 2.0)):
         raise ValueError(f"need dt > 0, K_o > 0 and K_o * dt < 2; got K_o={K_o}, dt={dt}")
-    return ObserverParams(K_o=K_o, dt=jnp.asarray(dt, K_o.dtype))
+    return Params(K_o=K_o, dt=jnp.asarray(dt, K_o.dtype))
 
 
 @struct.dataclass
-class ObserverState:
+class State:
     """Observer memory; ``n`` joints.
 
     Attributes:
@@ -69,7 +69,7 @@ class ObserverState:
 
 
 @struct.dataclass
-class ObserverInputs:
+class Inputs:
     """One tick's measurements.
 
     Attributes:
@@ -85,17 +85,17 @@ class ObserverInputs:
     tau_prev: jnp.ndarray
 
 
-def init(params: ObserverParams, mass, bias, qd) -> ObserverState:
+def init(params: Params, mass, bias, qd) -> State:
     """Start the observer at the current state (``p(0) = B qd``, ``r = 0``)."""
     n = params.K_o.shape[-1:]
     mass = trailing("mass", mass, n + n)
     bias = trailing("bias", bias, n)
     qd = trailing("qd", qd, n)
     p0 = jnp.einsum("...ij,...j->...i", mass, qd)
-    return ObserverState(integral=jnp.zeros_like(p0), p0=p0, r=jnp.zeros_like(p0), mass_prev=mass, bias_prev=bias)
+    return State(integral=jnp.zeros_like(p0), p0=p0, r=jnp.zeros_like(p0), mass_prev=mass, bias_prev=bias)
 
 
-def step(params: ObserverParams, state: ObserverState, inputs: ObserverInputs) -> tuple[ObserverState, jnp.ndarray]:
+def step(params: Params, state: State, inputs: Inputs) -> tuple[State, jnp.ndarray]:
     """Advance the residual by one tick (Energy tanks eq. 8, discrete form in the module docstring).
 
     Returns:
@@ -119,7 +119,7 @@ def step(params: ObserverParams, state: ObserverState, inputs: ObserverInputs) -
     p = jnp.einsum("...ij,...j->...i", mass, qd)
     r = params.K_o * (p - integral - state.p0)
     keep = lambda new, old: jnp.where(ok[..., None], new, old)
-    new = ObserverState(integral=keep(integral, state.integral), p0=state.p0, r=keep(r, state.r),
+    new = State(integral=keep(integral, state.integral), p0=state.p0, r=keep(r, state.r),
                         mass_prev=mass, bias_prev=bias)
     return new, new.r
 

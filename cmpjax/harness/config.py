@@ -169,7 +169,11 @@ def load_saved(schema: type[T], path: str | os.PathLike) -> T:
 
 def to_dict(cfg: Any) -> dict:
     """Plain nested dict of a parsed config (tuples as lists), e.g. for JSON."""
-    return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+    def plain(x):
+        if isinstance(x, Mapping):
+            return {k: plain(v) for k, v in x.items()}
+        return [plain(v) for v in x] if isinstance(x, (list, tuple)) else x
+    return plain(OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True))
 
 
 def to_yaml(cfg: Any) -> str:

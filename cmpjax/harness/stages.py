@@ -54,6 +54,8 @@ class StageRunner:
         self.run_dir, self.log, self.plan = run_dir, log, list(plan)
         self.path = os.path.join(run_dir, "stages.json")
         self.done = read_stages(run_dir)
+        for stale in glob.glob(os.path.join(run_dir, "**", ".tmp-*"), recursive=True):
+            os.unlink(stale)   # an atomic write cut off by a kill: never a valid output
         rerun = list(rerun)
         unknown = [r for r in rerun if r not in self.done and r not in self.plan]
         if unknown:

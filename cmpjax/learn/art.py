@@ -179,7 +179,8 @@ def classify(params: DDVFAParams, state: DDVFAState, X, batch_size: int | None =
 
     Samples are vmapped in chunks of ``batch_size`` (``lax.map``) so the
     ``(chunk, max_nodes, max_cats, 2 dim)`` intermediate fits in cache; default 16 on CPU
-    (measured fastest there), 1024 on accelerators (~200 MB intermediates at 32 x 32 x 48).
+    (fastest there in ``benchmarks/bench_assembly_blocks.py``), 1024 on accelerators (~200 MB
+    intermediates at 32 x 32 x 48).
     """
     X = trailing("X", X, (params.dim,))
     flat = X.reshape(-1, params.dim)

@@ -26,28 +26,20 @@ from cmpjax.primitives.phase import phase
 
 @struct.dataclass
 class CartesianDMPConfig:
-    """Static hyperparameters: position DMP fields (see :class:`dmp.DMPConfig`) plus orientation gains.
+    """Static hyperparameters: the position DMP's (shared by the orientation's basis, phase and
+    substeps) plus orientation gains.
 
     Attributes:
+      position: :class:`dmp.DMPConfig` (basis functions, gains, phase decay ``alpha_s``, substeps).
       beta_w: orientation damping ``beta_w`` (eq. 5), 25 by default.
       alpha_w: orientation stiffness ``alpha_w``; ``None`` gives critical damping ``beta_w^2 / 4``.
     """
-    n_basis: int = struct.field(pytree_node=False, default=20)
-    alpha: float = struct.field(pytree_node=False, default=25.0)
-    beta: float | None = struct.field(pytree_node=False, default=None)
-    alpha_s: float = struct.field(pytree_node=False, default=4.0)
-    overlap: float = struct.field(pytree_node=False, default=0.5)
-    n_substeps: int = struct.field(pytree_node=False, default=4)
+    position: dmp.DMPConfig = struct.field(pytree_node=False, default=dmp.DMPConfig())
     beta_w: float = struct.field(pytree_node=False, default=25.0)
     alpha_w: float | None = struct.field(pytree_node=False, default=None)
 
     def __post_init__(self):
         positive("beta_w", self.beta_w)
-        self.position  # validates the shared fields
-
-    @property
-    def position(self) -> dmp.DMPConfig:
-        return dmp.DMPConfig(self.n_basis, self.alpha, self.beta, self.alpha_s, self.overlap, self.n_substeps)
 
     @property
     def alpha_w_(self) -> float:
@@ -97,7 +89,7 @@ def fit(config: CartesianDMPConfig, p, q, dt, ridge=1e-8) -> CartesianDMPParams:
     T = q.shape[-2]
     tau = (T - 1) * dt
     t = jnp.arange(T, dtype=pos.weights.dtype) * dt
-    s = phase(t, tau, config.alpha_s)
+    s = phase(t, tau, config.position.alpha_s)
     eta = tau * angular_velocity(q, dt)
     etadot = dmp.finite_diff(eta, dt)
     qg, q0 = q[..., -1:, :], q[..., :1, :]
@@ -120,21 +112,21 @@ def init(config: CartesianDMPConfig, params: CartesianDMPParams, p0, q0, pdot0=N
 def step(config: CartesianDMPConfig, params: CartesianDMPParams, state: CartesianDMPState, dt):
     """Advance by ``dt`` s (uMPC-ART eqs. 1-7). Returns ``(state, (p, q, pdot, omega))``."""
     pst, _ = dmp.step(config.position, params.position, dmp.DMPState(state.t, state.p, state.pdot), dt)
-    h = dt / config.n_substeps
+    h = dt / config.position.n_substeps
     tau = params.position.tau[..., None]
     aw, bw = config.alpha_w_, config.beta_w
     d0 = quat.log_at(state.q0, params.q_goal)
 
     def sub(carry, _):
         t, q, eta = carry
-        s = phase(t, params.position.tau, config.alpha_s)
+        s = phase(t, params.position.tau, config.position.alpha_s)
         f = dmp.forcing(config.position, params.q_weights, s)
         etadot = (aw * (quat.log_at(q, params.q_goal) - d0 * s[..., None] + f) - bw * eta) / tau
         eta = eta + h * etadot
         q = quat.normalize(quat.multiply(quat.exp(h * eta / tau), q))
         return (t + h, q, eta), None
 
-    (t, q, eta), _ = jax.lax.scan(sub, (state.t, state.q, tau * state.omega), None, length=config.n_substeps)
+    (t, q, eta), _ = jax.lax.scan(sub, (state.t, state.q, tau * state.omega), None, length=config.position.n_substeps)
     new = CartesianDMPState(t=pst.t, p=pst.y, pdot=pst.ydot, q=q, omega=eta / tau, q0=state.q0)
     return new, (new.p, new.q, new.pdot, new.omega)
 

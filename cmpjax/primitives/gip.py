@@ -38,34 +38,18 @@ _SL_P, _SL_R, _SL_K, _SL_N = slice(0, 3), slice(3, 6), slice(6, 12), slice(12, 1
 
 @struct.dataclass
 class GIPConfig:
-    """Static decoder configuration (every field ``pytree_node=False``; hashable).
+    """Static decoder configuration (hashable): the ProDMP every channel uses (GIPD eq. 8).
 
     Attributes:
-      n_basis: weight basis functions per channel ``N`` (parameters per channel: ``N + 1``).
-      alpha: ProDMP gain (``beta = alpha / 4``), ~25.
-      alpha_phase: phase decay.
-      tau: horizon duration the phase is scaled with, s.
-      overlap, n_panels, n_nodes: see :class:`prodmp.ProDMPConfig`.
+      prodmp: :class:`prodmp.ProDMPConfig` (``n_basis`` weight basis functions per channel, so
+        ``N + 1`` parameters per channel; gain ``alpha``; phase decay; the horizon ``tau`` s the
+        phase is scaled with; quadrature).
     """
-    n_basis: int = struct.field(pytree_node=False, default=10)
-    alpha: float = struct.field(pytree_node=False, default=25.0)
-    alpha_phase: float = struct.field(pytree_node=False, default=3.0)
-    tau: float = struct.field(pytree_node=False, default=1.0)
-    overlap: float = struct.field(pytree_node=False, default=0.5)
-    n_panels: int | None = struct.field(pytree_node=False, default=None)
-    n_nodes: int = struct.field(pytree_node=False, default=8)
-
-    def __post_init__(self):
-        self.prodmp  # validates
-
-    @property
-    def prodmp(self) -> prodmp.ProDMPConfig:
-        return prodmp.ProDMPConfig(self.n_basis, self.alpha, self.alpha_phase, self.tau, self.overlap,
-                                   self.n_panels, self.n_nodes)
+    prodmp: prodmp.ProDMPConfig = struct.field(pytree_node=False, default=prodmp.ProDMPConfig())
 
     @property
     def n_params(self) -> int:
-        return int(self.n_basis) + 1
+        return int(self.prodmp.n_basis) + 1
 
 
 @struct.dataclass

@@ -30,6 +30,7 @@ from flax import struct
 from cmpjax.control import impedance
 from cmpjax.control.impedance import ImpedanceParams, ImpedanceRef
 from cmpjax.sim import sensing
+from cmpjax.sim.backends.protocol import Backend
 from cmpjax.sim.sensing import SensingParams
 from cmpjax.sim.types import Events, PhysicsParams, SimObs
 
@@ -123,7 +124,7 @@ def _world_keys(key, i, B):
     return jax.random.split(jax.random.fold_in(key, i), B)
 
 
-def rollout(backend, task, physics: PhysicsParams, policy_fn: Callable, executor_fn: Callable, *,
+def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable, executor_fn: Callable, *,
             key: jax.Array, impedance_params: ImpedanceParams, sensing_params: SensingParams | None = None,
             controller_fn: Callable | None = None, policy_state0: Pytree = (), executor_state0: Pytree = (),
             states_batched: bool = False, duration_s: float | None = None, log_every: int = 1,
@@ -131,7 +132,7 @@ def rollout(backend, task, physics: PhysicsParams, policy_fn: Callable, executor
     """Run a closed-loop batch of ``B = physics.qpos0.shape[0]`` worlds.
 
     Args:
-      backend: from ``sim.backends.make_backend`` (built for ``task``).
+      backend: a :class:`~cmpjax.sim.backends.protocol.Backend` from ``sim.backends.make_backend`` (built for ``task``).
       task: a ``sim.tasks.base.Task`` (rates, events, success, joint_torque).
       physics: PhysicsParams with leading (B,) axis.
       policy_fn: ``(policy_state, obs: SimObs, key) -> (policy_state, plan)``, called every policy_dt
@@ -324,6 +325,6 @@ def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, 
         return fns["finish"](RolloutLog(**entries), obs, carry, backend.status(worlds))
 
     # The backend's XLA options (e.g. mjx's) cover the whole rollout: its step is inlined here.
-    run = jax.jit(run, compiler_options=getattr(backend, "compiler_options", None))
+    run = jax.jit(run, compiler_options=backend.compiler_options)
     fns["runs"][run_key] = (backend, run)
     return run(worlds, physics, hp)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cmpjax.geometry import cholesky
-from cmpjax.sim.types import RobotState
+from cmpjax.control.robot_state import RobotState
 
 
 @struct.dataclass

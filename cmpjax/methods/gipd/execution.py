@@ -172,12 +172,10 @@ def _next_boundary(p, q, K, n, dt, rates: str = "pose") -> gip.GIPBoundary:
     ``rates="pose"`` (default) passes only the values of the stiffness and direction
     (``Kdot = ndot = 0``: C0); ``"all"`` their finite-difference rates too.
 
-    Why the default (measured, default preset, 20 nominal trials; see the README): a sampled plan's
-    ``K`` and ``n`` end rates (|ndot| ~ 2 /s, |Kdot| ~ 0.5 k_ref/s on BoxFlip) lie far outside the
-    smooth labelled rates of the training boundaries, and the network, conditioned on them,
-    predicted the pivot phase during the approach (BoxFlip GIPD 0/20 with "all", 19/20 with
-    "pose", seed 0). On MCB, whose interaction direction really turns with the lever, "all" did
-    better (seed 0: 20/20 vs 13/20; seed 1: 10/20 vs 1/20 with the same trained policies).
+    Why the default: a sampled plan's ``K`` and ``n`` end rates lie far outside the smooth labelled
+    rates of the training boundaries, and the network, conditioned on them, predicted the pivot
+    phase during BoxFlip's approach; on MCB, whose interaction direction really turns with the
+    lever, ``"all"`` did better (measurements: docs/results/gipd_boxflip.md).
     """
     check_chain_rates(rates)
     omega = quat.log_at(q[-2], q[-1]) / dt

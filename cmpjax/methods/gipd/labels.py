@@ -39,7 +39,7 @@ from cmpjax._checks import positive, trailing
 from cmpjax.geometry import quaternion as quat
 from cmpjax.geometry import spd
 from cmpjax.methods.gipd.config import LabelsConfig
-from cmpjax.primitives import gip
+from cmpjax.primitives import gip, prodmp
 from cmpjax.primitives.dmp import finite_diff
 
 SELECTIONS = ("contact", "motion")
@@ -343,7 +343,7 @@ def horizon_targets(p, q, K, n, dt: float, horizon: int, labels: Labels = None, 
                          f"horizon {horizon!r}, stride {stride!r}")
     positive("dt", dt)
     if config is None:
-        config = gip.GIPConfig(tau=(H - 1) * float(dt))
+        config = gip.GIPConfig(prodmp.ProDMPConfig(tau=(H - 1) * float(dt)))
     tg = _horizon_targets(p, q, K, n, float(dt), H, int(stride), config, float(ridge))
     if labels is not None:
         idx = tg.starts[:, None] + jnp.arange(H)[None, :]

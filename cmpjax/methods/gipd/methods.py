@@ -21,7 +21,7 @@ from cmpjax.methods.gipd import execution as ex
 from cmpjax.methods.gipd import labels as glabels
 from cmpjax.methods.gipd import policy as gpolicy
 from cmpjax.methods.gipd.episodes import Episodes
-from cmpjax.primitives import gip
+from cmpjax.primitives import gip, prodmp
 
 
 def restart_tag(method: str, restart: int) -> str:
@@ -77,7 +77,7 @@ def dataset(ctx, kind: str):
     sources, executed = _training_episodes(ctx)
     pc = ctx.cfg.policy
     H = pc.horizon
-    cfg_gip = gip.GIPConfig(n_basis=pc.n_basis, tau=(H - 1) * ctx.task.policy_dt)
+    cfg_gip = gip.GIPConfig(prodmp.ProDMPConfig(n_basis=pc.n_basis, tau=(H - 1) * ctx.task.policy_dt))
     obs_l, tg_l = [], []
     for src, eps in zip(sources, executed):
         f = lambda x: _pad_end(eps.frames(x)[0], H)

@@ -29,7 +29,7 @@ from cmpjax.io import checkpoints
 from cmpjax.learn import diffusion, nets
 from cmpjax.methods.gipd import data as gdata
 from cmpjax.methods.gipd.loss import LossWeights, geometric_loss
-from cmpjax.primitives import gip
+from cmpjax.primitives import gip, prodmp
 
 HEADS = ("gip", "trajectory")
 DP_DIM = 6
@@ -42,7 +42,7 @@ class PolicyConfig:
     Attributes:
       obs_dim: features per observation frame ``D``; h_o: history length (GIPD eq. 2).
       horizon: ``H`` policy-rate samples per primitive (eq. 3); dt: their spacing, s.
-      gip: decoder configuration (``n_basis``, ``tau``...); ``None``: ``GIPConfig(tau=(H-1) dt)``
+      gip: decoder configuration; ``None``: ``GIPConfig(ProDMPConfig(tau=(H-1) dt))``
         (the default of :func:`cmpjax.methods.gipd.labels.horizon_targets`).
       head: ``"gip"`` (GIPD) or ``"trajectory"`` (DP baseline).
       diffusion_steps, schedule: training noise levels, ``"cosine"`` or ``"linear"``.
@@ -85,7 +85,7 @@ class PolicyConfig:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.gip is None:
-            object.__setattr__(self, "gip", gip.GIPConfig(tau=(self.horizon - 1) * float(self.dt)))
+            object.__setattr__(self, "gip", gip.GIPConfig(prodmp.ProDMPConfig(tau=(self.horizon - 1) * float(self.dt))))
         object.__setattr__(self, "down_dims", tuple(self.down_dims))
         object.__setattr__(self, "head_hidden", tuple(self.head_hidden))
 
@@ -99,7 +99,7 @@ class PolicyConfig:
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
-        d["gip"] = {f.name: getattr(self.gip, f.name) for f in dataclasses.fields(self.gip)}
+        d["gip"] = {"prodmp": {f.name: getattr(self.gip.prodmp, f.name) for f in dataclasses.fields(self.gip.prodmp)}}
         return d
 
     @classmethod
@@ -107,7 +107,7 @@ class PolicyConfig:
         d = dict(d)
         if "k_ref" not in d:
             raise ValueError("this policy was saved without its stiffness unit k_ref (an older cmpjax); retrain it")
-        d["gip"] = gip.GIPConfig(**d["gip"])
+        d["gip"] = gip.GIPConfig(prodmp.ProDMPConfig(**d["gip"]["prodmp"]))
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 

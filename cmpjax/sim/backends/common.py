@@ -20,7 +20,8 @@ import numpy as np
 
 from cmpjax.geometry import quaternion
 from cmpjax.sim.robots import RobotInfo
-from cmpjax.sim.types import RobotState, SensorSpec, SimObs
+from cmpjax.control.robot_state import RobotState
+from cmpjax.sim.types import SensorSpec, SimObs
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

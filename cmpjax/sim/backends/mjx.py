@@ -35,22 +35,16 @@ from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsPara
 # Why deep trees are slow on MJX: MJX builds each kinematic-tree level's pose from its parent's,
 # one ``vmap`` per level (``mujoco.mjx._src.scan``). XLA's fusion inlines the levels into each other
 # and re-evaluates the shared parent values once per use, so compile and run time grow exponentially
-# with tree depth. Two remedies, measured in one run on a 2-core CPU, 2 worlds, seconds per
-# ``mjx.step`` of the depth-9 FR3 BoxFlip scene (0.074 s with XLA's defaults;
-# benchmarks/results/cpu-2core-2026-12-17/mjx_depth9_modes_batch2.json):
+# with tree depth. Two remedies (measurements: docs/notes/mjx_deep_trees.md):
 #  - level barriers (``level_barriers``): an ``optimization_barrier`` on each level's output, so
-#    XLA fuses within a level but not across levels: 0.012 s; the backend's default for trees of
+#    XLA fuses within a level but not across levels; the backend's default for trees of
 #    DEEP_TREE_DEPTH or more;
 #  - DEEP_TREE_OPTIONS, XLA's fusion passes off everywhere ("fusion" on CPU, "priority-fusion" on
-#    GPU): 0.031 s; pass as ``compiler_options``. Together with the barriers it is slower at XLA's
-#    defaults (0.024 s) but fastest at XLA optimisation level 0, which the test suite compiles at
-#    (0.050 s, against 0.196 s with barriers alone; mjx_fr3_opt0.json in the same folder).
+#    GPU); pass as ``compiler_options``. With the barriers it is slower at XLA's defaults but
+#    fastest at XLA optimisation level 0, which the test suite compiles at.
 DEEP_TREE_OPTIONS = {"xla_disable_hlo_passes": "fusion,priority-fusion,multi_output_fusion"}
-# From this depth on, ``level_barriers="auto"`` turns the barriers on (a 7-hinge chain's mjx.step:
-# 0.019 s fused, 0.0071 s unfused, even at depth 6). For the depth-2 tool BoxFlip scene two runs
-# disagreed (barriers 0.86x and 1.4x the fused step time), so shallow trees keep XLA's defaults.
-# Measured on CPU; on GPU the barriers are on by the same mechanism, not yet measured
-# (benchmarks/gpu_fr3_mjx.sh).
+# From this depth on, ``level_barriers="auto"`` turns the barriers on; shallow trees (the tool
+# BoxFlip scene) keep XLA's defaults. On GPU the barriers are on by the same mechanism.
 DEEP_TREE_DEPTH = 7
 
 _barrier_state = threading.local()

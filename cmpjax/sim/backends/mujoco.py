@@ -93,6 +93,7 @@ class MujocoBackend:
 
     name = "mujoco"
     is_jax = False
+    compiler_options = None   # the rollout's jitted parts use XLA's defaults
 
     def __init__(self, scene: Scene, n_threads: int | None = None, max_qvel: float = 1e3,
                  parallel: str = "thread"):

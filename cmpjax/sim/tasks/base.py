@@ -71,8 +71,8 @@ class Task:
 
         The GIPD tasks give poses only (TCP and object pose, joint angles), as a camera and joint
         encoders would; the history ``h_o`` carries motion. Velocities are left out on purpose:
-        measured on BoxFlip (default preset), adding the TCP and box twists lowered ACP from 10/20
-        to 4/20 and DP from 7/20 to 3/20 (compounding: a small rise read back as the pivot phase).
+        with the TCP and box twists added, ACP and DP did worse on BoxFlip (compounding: a small
+        rise read back as the pivot phase; docs/results/gipd_boxflip.md).
         """
         raise NotImplementedError
 

@@ -64,6 +64,7 @@ FR3_IK_SEED = (0.0, 0.3, 0.0, -2.5, 0.0, 4.3, math.pi / 4)
 FR3_TIP_LENGTH = 0.15                     # FR3 variant: finger length [m]
 FR3_PLATFORM = (0.58, 1.0)                # FR3 variant: platform x extent [m] (the wrist stays behind it)
 
+FR3_MAX_TIME_S = 4.5   # s, episode length of the FR3 variant
 CONDITIONS = ("nominal", "heavy")
 ALIASES = {"challenging": "heavy"}
 
@@ -97,11 +98,14 @@ class BoxFlip(Task):
     tool_jitter = 0.005    # tool start offset [m], uniform +- per axis
 
     def __init__(self, robot: str = "tool"):
+        """``robot``: ``"tool"`` (the 3-DoF tool robot) or ``"fr3"`` (the 7-DoF arm, episode ``FR3_MAX_TIME_S``)."""
         if robot not in ("tool", "fr3"):
             raise ValueError(f"robot must be 'tool' or 'fr3', got {robot!r}")
         self.robot = robot
         if robot == "fr3":
-            self.name, self.origin = "boxflip_fr3", FR3_ORIGIN
+            # The arm follows the expert's command more slowly than the tool: its heavy-box flips
+            # end after the tool's 3 s episode (docs/results/gipd_tasks.md), so its episode is longer.
+            self.name, self.origin, self.max_time_s = "boxflip_fr3", FR3_ORIGIN, FR3_MAX_TIME_S
             self.sensors = dataclasses.replace(self.sensors, contact_pairs=(("fr3_finger", "box_geom"),
                                                                              ("box_geom", "step")))
 

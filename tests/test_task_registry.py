@@ -1,0 +1,27 @@
+"""Every registered task (cmpjax.sim.tasks.TASKS): its scripted expert succeeds in most trials of
+each of its conditions, a do-nothing policy in the same batch fails, and the scene accepts the
+conditions the registry declares."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cmpjax.sim import experts
+from cmpjax.sim.tasks import TASKS, get_task
+
+# LEGO's diagonal condition was always a slow check (long insertions); it keeps its mark.
+CASES = [pytest.param(t.name, c, marks=pytest.mark.slow if (t.name, c) == ("lego", "diagonal") else ())
+         for t in TASKS for c in t.conditions]
+
+
+@pytest.mark.parametrize("name, condition", CASES)
+def test_expert_succeeds_and_do_nothing_fails(name, condition):
+    task = get_task(name)
+    assert condition in task.conditions
+    phys = task.sample_physics(jax.random.PRNGKey(5), 4, condition)
+    ctl = experts.Either(experts.get_expert(task), experts.Hold())
+    s0 = ctl.init_state(jnp.array([True, True, True, False]), experts.initial_obs(task, condition, phys))
+    res = experts.run(task, condition, phys, ctl, state0=s0)
+    ok = np.asarray(res.success)
+    assert ok[:3].sum() >= 2, (name, condition, ok)
+    assert not ok[3], (name, condition)
