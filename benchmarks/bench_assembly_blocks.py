@@ -145,7 +145,7 @@ def bench_ampc(horizons, worlds):
     model = ampc.rigid_chain_model(FR3_DH, FR3_INERTIALS, flange_d=FR3_FLANGE_D, tcp_offset=(0, 0, 0.1),
                                    armature=FR3_ARMATURE)
     n = 7
-    params = ampc.AMPCParams(dt=0.005, w_q=jnp.full(n, 100.0), w_qd=jnp.full(n, 1.0), w_u=jnp.full(n, 1e-3),
+    params = ampc.Params(model=model, dt=0.005, w_q=jnp.full(n, 100.0), w_qd=jnp.full(n, 1.0), w_u=jnp.full(n, 1e-3),
                              q_min=jnp.full(n, -3.0), q_max=jnp.full(n, 3.0), qd_max=jnp.full(n, 2.5),
                              tau_max=jnp.asarray(FR3_TAU_MAX), solver=ilqr.ILQRParams(max_iter=5))
     comp = ampc.ComplianceParams()
@@ -157,9 +157,9 @@ def bench_ampc(horizons, worlds):
         R_ref = jnp.broadcast_to(R0, (H, 3, 3))
 
         def solve(q, qd):
-            ref = ampc.make_reference(model, params, comp, q, p_ref, R_ref, jnp.zeros((H, 6)), 0.2,
+            ref = ampc.make_reference(params, comp, q, p_ref, R_ref, jnp.zeros((H, 6)), 0.2,
                                       jnp.array([0.0, 0.0, -1.0]))
-            return ampc.step(model, params, ampc.init(model, q, H), q, qd, ref)
+            return ampc.step(params, ampc.init(params, q, H), ampc.Inputs(q, qd, ref))
 
         for B in worlds:
             tick = jax.jit(solve if B == 1 else jax.vmap(solve))

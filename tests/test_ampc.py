@@ -115,7 +115,7 @@ def test_differential_ik_tracks_reachable_path():
 
 def _params(model, H):
     n = model.n
-    return ampc.AMPCParams(dt=0.005, w_q=jnp.full(n, 100.0), w_qd=jnp.full(n, 1.0), w_u=jnp.full(n, 1e-3),
+    return ampc.Params(model=model, dt=0.005, w_q=jnp.full(n, 100.0), w_qd=jnp.full(n, 1.0), w_u=jnp.full(n, 1e-3),
                            q_min=jnp.asarray(robots.FR3_Q_MIN), q_max=jnp.asarray(robots.FR3_Q_MAX),
                            qd_max=jnp.asarray(robots.FR3_QD_MAX), tau_max=jnp.asarray(robots.FR3_TAU_MAX))
 
@@ -141,14 +141,15 @@ def test_ampc_receding_horizon_tracks_and_respects_limits():
     @jax.jit
     @jax.vmap
     def tick(state, q, qd, on):
-        ref = ampc.make_reference(model, params, comp, q, p_ref, R_ref, w, 0.1, jnp.array([0.0, 0.0, 1.0]))
+        ref = ampc.make_reference(params, comp, q, p_ref, R_ref, w, 0.1, jnp.array([0.0, 0.0, 1.0]))
         ref = ref.replace(K=on * ref.K, D=on * ref.D, lam_d=on * ref.lam_d)
-        state, (tau, sol) = ampc.step(model, params, state, q, qd, ref)
+        state, out = ampc.step(params, state, ampc.Inputs(q, qd, ref))
+        tau, sol = out.tau, out.solution
         qd = qd + params.dt * ampc.forward_dynamics(model, q, qd, tau, jax.tree.map(lambda a: a[0], ref), params.dt)
         return state, q + params.dt * qd, qd, tau, sol
 
     q, qd = jnp.stack([q0, q0]), jnp.zeros((2, 7))
-    state = jax.vmap(lambda q: ampc.init(model, q, H))(q)
+    state = jax.vmap(lambda q: ampc.init(params, q, H))(q)
     d0 = float(jnp.linalg.norm(p0 - goal))
     for _ in range(60):
         state, q, qd, tau, sol = tick(state, q, qd, cim)
@@ -170,9 +171,9 @@ def test_batched_ampc_step_has_no_lapack_call():
     p0, R0 = model.fk(q[0])
 
     def tick(q, qd):
-        ref = ampc.make_reference(model, params, ampc.ComplianceParams(), q, jnp.broadcast_to(p0, (H, 3)),
+        ref = ampc.make_reference(params, ampc.ComplianceParams(), q, jnp.broadcast_to(p0, (H, 3)),
                                   jnp.broadcast_to(R0, (H, 3, 3)), jnp.zeros((H, 6)), 0.1, jnp.array([0.0, 0.0, 1.0]))
-        return ampc.step(model, params, ampc.init(model, q, H), q, qd, ref)[1][0]
+        return ampc.step(params, ampc.init(params, q, H), ampc.Inputs(q, qd, ref))[1].tau
 
     text = jax.jit(jax.vmap(tick)).lower(q, jnp.zeros_like(q)).as_text()
     assert "lapack" not in text.lower() and "custom_call" not in text

@@ -157,18 +157,20 @@ def test_train_loop_normalises_and_checkpoint_roundtrip(tmp_path):
     back = crp_model.load(str(tmp_path / "ckpt"), cfg)
     w = data["obs"][:5]
     np.testing.assert_allclose(crp_model.predict_chunk(back, w), crp_model.predict_chunk(model, w), rtol=1e-6)
-    st = crp_model.policy_init(model, M=3)
-    st, q = crp_model.policy_step(model, st, w[0])
+    agg = aggregation.make_params(M=3)
+    st = crp_model.policy_init(model, agg)
+    st, q = crp_model.policy_step(model, agg, st, w[0])
     np.testing.assert_allclose(q, crp_model.predict_chunk(model, w[0])[0], rtol=1e-6)
 
 
 # -------------------------------------------------------------------------------------- aggregation
 def test_aggregation_m1_returns_newest():
-    st = aggregation.init(1, 4, 2)
+    p = aggregation.make_params(M=1, alpha=0.3)
+    st = aggregation.init(p, 4, 2)
     rng = np.random.default_rng(6)
     for _ in range(5):
         c = rng.normal(size=(4, 2)).astype(np.float32)
-        st, q = aggregation.step(st, c, alpha=0.3)
+        st, q = aggregation.step(p, st, c)
         np.testing.assert_allclose(q, c[0])
 
 
@@ -179,10 +181,13 @@ def test_aggregation_weights_follow_alpha_powers():
     chunks = rng.normal(size=(6, K, 2)).astype(np.float32)
 
     @chex.assert_max_traces(n=1)
-    def run(cs):
-        return jax.lax.scan(lambda s, c: aggregation.step(s, c, alpha), aggregation.init(M, K, 2), cs)[1]
+    def run(p, cs):
+        return jax.lax.scan(lambda s, c: aggregation.step(p, s, c), aggregation.init(p, K, 2), cs)[1]
 
-    q = np.asarray(jax.jit(run)(chunks))
+    jrun = jax.jit(run)
+    q = np.asarray(jrun(aggregation.make_params(M, alpha), chunks))
+    q2 = np.asarray(jrun(aggregation.make_params(M, 0.9), chunks))   # alpha is a leaf: no retrace
+    assert not np.allclose(q, q2)
     for t in range(6):                                       # direct eq. 18 with the candidates that exist
         ms = [m for m in range(M) if t - m >= 0]
         w = np.array([alpha**m for m in ms])
@@ -191,9 +196,10 @@ def test_aggregation_weights_follow_alpha_powers():
 
 
 def test_aggregation_skips_candidates_older_than_chunk():
-    st = aggregation.init(4, 2, 1)
+    p = aggregation.make_params(M=4, alpha=1.0)
+    st = aggregation.init(p, 2, 1)
     for v in (1.0, 2.0, 3.0):
-        st, q = aggregation.step(st, jnp.full((2, 1), v), alpha=1.0)
+        st, q = aggregation.step(p, st, jnp.full((2, 1), v))
     np.testing.assert_allclose(q, [2.5])                     # only chunks from now and 1 step ago reach "now"
 
 

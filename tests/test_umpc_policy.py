@@ -22,14 +22,14 @@ def params():
     q = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
     w = np.concatenate([np.zeros((T, 2)), -5.0 * s, np.zeros((T, 3))], axis=1)
     align, insert = wrench_dmp.fit_stages(cfg, jnp.asarray(p), jnp.asarray(q), jnp.asarray(w), 0.01, [50])
-    return pol.PolicyParams(dmp_config=cfg, align=align, insert=insert, p_goal=jnp.array([0.4, 0.0, 0.1]),
-                            n_d=jnp.array([0.0, 0.0, -1.0]), explore_duration=0.2, detect_duration=0.31,
+    return pol.Params(dmp_config=cfg, align=align, insert=insert, p_goal=jnp.array([0.4, 0.0, 0.1]),
+                      n_d=jnp.array([0.0, 0.0, -1.0]), dt=DT, explore_duration=0.2, detect_duration=0.31,
                             n_confirm=3, retreat_duration=0.1)
 
 
 def _run(params, script, n_ticks=400):
     """Closed loop with an ideal tracker (EE = reference) and a scripted classifier."""
-    step = jax.jit(lambda st, lab, p, q: pol.step(params, st, lab, p, q, DT))
+    step = jax.jit(lambda st, lab, p, q: pol.step(params, st, pol.Inputs(lab, p, q)))
     st = pol.init(params, jnp.array([0.4, 0.0, 0.2]), jnp.array([1.0, 0, 0, 0]))
     p, q = st.p_hold, st.q_hold
     stages, outs = [], []
@@ -112,7 +112,7 @@ def test_scan_and_vmap_match_loop(params):
 
         def body(c, lab):
             st, p, q = c
-            st, out = pol.step(prm, st, lab, p, q, DT)
+            st, out = pol.step(prm, st, pol.Inputs(lab, p, q))
             return (st, out.p_ref, out.q_ref), out.stage
 
         (st, _, _), stages = jax.lax.scan(body, (st, st.p_hold, st.q_hold), -jnp.ones(n + 5, jnp.int32))

@@ -287,10 +287,11 @@ class StepReference:
 
 
 @struct.dataclass
-class AMPCParams:
-    """MPC weights, limits and solver settings.
+class Params:
+    """The arm's prediction model, MPC weights, limits and solver settings.
 
     Attributes:
+      model: the :class:`ArmModel` of eq. 17 (static: pure callables).
       dt: prediction step (s); the paper solves at 200 Hz.
       w_q, w_qd, w_u: ``(n,)`` diagonal Q (position, velocity) and R weights.
       terminal_scale: ``Q_f = terminal_scale * Q``.
@@ -300,6 +301,7 @@ class AMPCParams:
       solver: :class:`cmpjax.control.ilqr.ILQRParams`.
     """
 
+    model: ArmModel = struct.field(pytree_node=False)
     dt: float
     w_q: jnp.ndarray
     w_qd: jnp.ndarray
@@ -338,8 +340,9 @@ def forward_dynamics(model: ArmModel, q, qd, tau, ref: StepReference, dt=0.0) ->
     return cholesky.spd_solve(A, tau + J.T @ lam - model.bias(q, qd))
 
 
-def mpc_problem(model: ArmModel, params: AMPCParams) -> ilqr.Problem:
+def mpc_problem(params: Params) -> ilqr.Problem:
     """iLQR problem of eq. 16 with the eq. 17-18 prediction model (state ``(2n,)``, control ``(n,)``)."""
+    model = params.model
     n = model.n
 
     def dynamics(x, u, ref):
@@ -408,19 +411,19 @@ def differential_ik(model: ArmModel, q0, p_ref, R_ref, dt: float, damping: float
 
 
 @struct.dataclass
-class AMPCState:
+class State:
     """Warm-start controls ``U (H, n)`` for the next receding-horizon solve."""
 
     U: jnp.ndarray
 
 
-def init(model: ArmModel, q, horizon: int) -> AMPCState:
+def init(params: Params, q, horizon: int) -> State:
     """Warm start with the gravity torque at ``q``."""
-    g = model.bias(q, jnp.zeros_like(q))
-    return AMPCState(U=jnp.broadcast_to(g, (horizon, model.n)))
+    g = params.model.bias(q, jnp.zeros_like(q))
+    return State(U=jnp.broadcast_to(g, (horizon, params.model.n)))
 
 
-def make_reference(model: ArmModel, params: AMPCParams, compliance: ComplianceParams, q, p_ref, R_ref,
+def make_reference(params: Params, compliance: ComplianceParams, q, p_ref, R_ref,
                    wrench_stage, S, n_d) -> StepReference:
     """Stacked per-step MPC reference from a Cartesian pose/wrench reference (Algorithm 2, "Global").
 
@@ -432,6 +435,7 @@ def make_reference(model: ArmModel, params: AMPCParams, compliance: CompliancePa
     Returns:
       :class:`StepReference` with leading axis H; the CIM reference pose is the pose reference.
     """
+    model = params.model
     q_d, qd_d = differential_ik(model, q, p_ref, R_ref, params.dt, q_min=params.q_min, q_max=params.q_max)
     K, D, lam = contact_parameters(compliance, S, n_d, p_ref, wrench_stage)
     K, D = jnp.broadcast_to(K, lam.shape), jnp.broadcast_to(D, lam.shape)
@@ -442,22 +446,37 @@ def make_reference(model: ArmModel, params: AMPCParams, compliance: CompliancePa
     return StepReference(q_d=q_d, qd_d=qd_d, u_ref=u_ref, p_c=p_ref, R_c=R_ref, K=K, D=D, lam_d=lam)
 
 
-def step(model: ArmModel, params: AMPCParams, state: AMPCState, q, qd, ref: StepReference):
+@struct.dataclass
+class Inputs:
+    """One MPC tick's inputs: measured joint state ``q, qd (n,)`` and the stacked
+    :class:`StepReference` ``ref`` (leading axis H; the last entry also serves as terminal reference)."""
+
+    q: jnp.ndarray
+    qd: jnp.ndarray
+    ref: StepReference
+
+
+@struct.dataclass
+class Outputs:
+    """``tau (n,)``: the first optimal torque, clamped to ``tau_max``; ``solution``: the iLQR
+    :class:`~cmpjax.control.ilqr.Solution` of this tick."""
+
+    tau: jnp.ndarray
+    solution: ilqr.Solution
+
+
+def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
     """One receding-horizon AMPC solve (eq. 16). Scan-able at the MPC rate.
 
-    Args:
-      q, qd: ``(n,)`` measured joint state; ref: stacked :class:`StepReference` (leading axis H,
-        the last entry also serves as terminal reference).
-    Returns:
-      ``(state, (tau (n,), solution))``: the first optimal torque, clamped to ``tau_max``, and the
-      iLQR :class:`~cmpjax.control.ilqr.Solution`; the state holds the shifted plan. A non-finite
-      solve falls back to the reference torque ``u_ref[0]`` (safe hold) and resets the warm start.
+    The state holds the shifted plan. A non-finite solve falls back to the reference torque
+    ``u_ref[0]`` (safe hold) and resets the warm start.
     """
-    x0 = jnp.concatenate([trailing("q", q, (model.n,)), trailing("qd", qd, (model.n,))])
+    n, ref = params.model.n, inputs.ref
+    x0 = jnp.concatenate([trailing("q", inputs.q, (n,)), trailing("qd", inputs.qd, (n,))])
     term = jax.tree.map(lambda a: a[-1], ref)
-    sol = ilqr.solve(mpc_problem(model, params), params.solver, x0, state.U, ref, term,
+    sol = ilqr.solve(mpc_problem(params), params.solver, x0, state.U, ref, term,
                      -params.tau_max, params.tau_max)
     ok = jnp.all(jnp.isfinite(sol.U))
     tau = jnp.where(ok, sol.U[0], jnp.clip(ref.u_ref[0], -params.tau_max, params.tau_max))
     U_next = jnp.where(ok, ilqr.shift_controls(sol.U), ref.u_ref)
-    return AMPCState(U=U_next), (tau, sol)
+    return State(U=U_next), Outputs(tau=tau, solution=sol)

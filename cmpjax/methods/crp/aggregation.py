@@ -9,7 +9,9 @@ where ``q_hat^(t-m)_t`` is the entry for time ``t`` of the chunk predicted ``m``
 prediction; ``alpha < 1`` favours it. CRP uses ``M = 3``; it does not give ``alpha`` (default 0.5 here:
 reconstruction, configurable).
 
-``init`` / ``step`` keep the last ``M`` chunks in a ring-free shift buffer and are ``lax.scan``-able.
+``init(params, ...) -> State`` / ``step(params, state, chunk) -> (State, q)`` keep the last ``M``
+chunks in a shift buffer and are ``lax.scan``-able; ``alpha`` is a leaf of :class:`Params`, so a
+sweep can ``vmap`` over it.
 """
 from __future__ import annotations
 
@@ -20,7 +22,24 @@ from cmpjax._checks import trailing
 
 
 @struct.dataclass
-class AggState:
+class Params:
+    """Eq. 18 hyperparameters: ``alpha`` (decay per step of age, ``(...)``) and ``M`` (static,
+    chunks aggregated; CRP uses 3)."""
+    alpha: jnp.ndarray
+    M: int = struct.field(pytree_node=False, default=3)
+
+
+def make_params(M: int = 3, alpha: float = 0.5) -> Params:
+    """Validated :class:`Params` (``alpha`` default 0.5: a reconstruction, the paper gives none)."""
+    if not 1 <= int(M):
+        raise ValueError(f"M must be >= 1, got {M}")
+    if not float(alpha) > 0:
+        raise ValueError(f"alpha must be > 0, got {alpha}")
+    return Params(alpha=jnp.asarray(alpha, jnp.result_type(float)), M=int(M))
+
+
+@struct.dataclass
+class State:
     """Buffer of the last ``M`` chunks, newest first.
 
     Attributes:
@@ -41,16 +60,14 @@ def weights(M: int, alpha: float, available=None) -> jnp.ndarray:
     return w / jnp.sum(w, axis=-1, keepdims=True)
 
 
-def init(M: int, K: int, n: int, batch_shape=(), dtype=None) -> AggState:
-    """Empty buffer for ``M`` chunks of ``K`` frames of ``n`` joints."""
-    if not 1 <= M:
-        raise ValueError(f"M must be >= 1, got {M}")
+def init(params: Params, K: int, n: int, batch_shape=(), dtype=None) -> State:
+    """Empty buffer for ``params.M`` chunks of ``K`` frames of ``n`` joints."""
     dtype = dtype or jnp.zeros(()).dtype
-    return AggState(chunks=jnp.zeros(tuple(batch_shape) + (M, K, n), dtype),
-                    count=jnp.zeros(tuple(batch_shape), jnp.int32))
+    return State(chunks=jnp.zeros(tuple(batch_shape) + (params.M, K, n), dtype),
+                 count=jnp.zeros(tuple(batch_shape), jnp.int32))
 
 
-def step(state: AggState, chunk: jnp.ndarray, alpha: float = 0.5) -> tuple[AggState, jnp.ndarray]:
+def step(params: Params, state: State, chunk: jnp.ndarray) -> tuple[State, jnp.ndarray]:
     """Push the newest chunk ``(..., K, n)`` and return the executed command ``(..., n)`` (CRP eq. 18).
 
     Candidates older than ``K - 1`` steps have no entry for the current time and are skipped.
@@ -61,6 +78,6 @@ def step(state: AggState, chunk: jnp.ndarray, alpha: float = 0.5) -> tuple[AggSt
     count = jnp.minimum(state.count + 1, M)
     m = jnp.arange(M)
     cand = chunks[..., m, jnp.minimum(m, K - 1), :]               # (..., M, n): entry for "now"
-    w = weights(M, alpha, jnp.minimum(count, K))
+    w = weights(M, params.alpha, jnp.minimum(count, K))
     q = jnp.sum(w[..., :, None] * cand, axis=-2)
-    return AggState(chunks=chunks, count=count), q
+    return State(chunks=chunks, count=count), q

@@ -125,19 +125,19 @@ def predict_chunk(model: CRPModel, obs_window: jnp.ndarray) -> jnp.ndarray:
     return model.act_norm.denormalize(y)
 
 
-def policy_init(model: CRPModel, M: int = 3, batch_shape=()) -> aggregation.AggState:
-    """Aggregation buffer for the deployed policy (CRP uses ``M = 3``)."""
-    return aggregation.init(M, model.cfg.K, model.cfg.act_dim, batch_shape)
+def policy_init(model: CRPModel, agg: aggregation.Params, batch_shape=()) -> aggregation.State:
+    """Aggregation buffer for the deployed policy (``agg``: ``aggregation.make_params(M=3)`` as in CRP)."""
+    return aggregation.init(agg, model.cfg.K, model.cfg.act_dim, batch_shape)
 
 
 @jax.jit
-def policy_step(model: CRPModel, state: aggregation.AggState, obs_window: jnp.ndarray, alpha: float = 0.5):
+def policy_step(model: CRPModel, agg: aggregation.Params, state: aggregation.State, obs_window: jnp.ndarray):
     """One control step: predict a chunk and return the aggregated position reference (CRP eqs. 12, 18).
 
     Returns:
       ``(state, q_exec (..., act_dim))``, the reference for the low-level PD controller (CRP eq. 26).
     """
-    return aggregation.step(state, predict_chunk(model, obs_window), alpha)
+    return aggregation.step(agg, state, predict_chunk(model, obs_window))
 
 
 def save(path: str, model: CRPModel) -> None:

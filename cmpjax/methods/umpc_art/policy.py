@@ -45,7 +45,7 @@ class Stage(enum.IntEnum):
 
 
 @struct.dataclass
-class PolicyParams:
+class Params:
     """Policy configuration (pytree; ``dmp_config`` static).
 
     Attributes:
@@ -53,6 +53,7 @@ class PolicyParams:
       align, insert: stage :class:`wrench_dmp.WDMPParams` (same ``n_basis``).
       p_goal: ``(3,)`` estimated goal position (e.g. hole centre), m (eq. 11).
       n_d: ``(3,)`` unit assembly axis (eq. 12).
+      dt: control period, s (static).
       explore: :class:`exploration.ExplorationParams`; detect: :class:`exploration.AlignmentCheckParams`.
     """
 
@@ -61,6 +62,7 @@ class PolicyParams:
     insert: wrench_dmp.WDMPParams
     p_goal: jnp.ndarray
     n_d: jnp.ndarray
+    dt: float = struct.field(pytree_node=False)
     explore: exploration.ExplorationParams = struct.field(default_factory=exploration.ExplorationParams)
     detect: exploration.AlignmentCheckParams = struct.field(default_factory=exploration.AlignmentCheckParams)
     dmp_end: float = 1.0
@@ -74,7 +76,7 @@ class PolicyParams:
 
 
 @struct.dataclass
-class PolicyState:
+class State:
     """``stage`` int32, ``t_stage`` s in the stage, ``t`` s since start, ``attempt`` (0 = first),
     ``n_aligned`` consecutive aligned frames, ``dmp`` the active stage wDMP state, and the held
     pose/wrench ``p_hold (3,), q_hold (4,), w_hold (6,)``."""
@@ -91,7 +93,17 @@ class PolicyState:
 
 
 @struct.dataclass
-class PolicyOutput:
+class Inputs:
+    """One control tick's inputs: ``label`` int, the median-filtered DDVFA category (-1 = mismatch);
+    ``p_ee (3,)``, ``q_ee (4,)`` the measured EE pose (start of the insertion wDMP, lever arm)."""
+
+    label: jnp.ndarray
+    p_ee: jnp.ndarray
+    q_ee: jnp.ndarray
+
+
+@struct.dataclass
+class Outputs:
     """AMPC references of this tick: ``p_ref (3,)``, ``q_ref (4,)`` wxyz, ``wrench (6,)`` the stage
     wrench lambda_stage (N, Nm), ``n_d (3,)``, ``stage`` int32, ``transition`` bool (stage changed)."""
 
@@ -107,33 +119,27 @@ def _where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
-def init(params: PolicyParams, p0, q0, wrench0=None) -> PolicyState:
+def init(params: Params, p0, q0, wrench0=None) -> State:
     """Start the alignment wDMP at the measured EE pose ``p0 (3,), q0 (4,)``."""
     p0, q0 = trailing("p0", p0, (3,)), trailing("q0", q0, (4,))
     w0 = jnp.zeros(6, p0.dtype) if wrench0 is None else trailing("wrench0", wrench0, (6,))
     d = wrench_dmp.init(params.dmp_config, params.align, p0, q0, w0)
     z = jnp.zeros((), jnp.int32)
-    return PolicyState(stage=jnp.asarray(Stage.ALIGN, jnp.int32), t_stage=jnp.zeros((), p0.dtype),
+    return State(stage=jnp.asarray(Stage.ALIGN, jnp.int32), t_stage=jnp.zeros((), p0.dtype),
                        t=jnp.zeros((), p0.dtype), attempt=z, n_aligned=z, dmp=d, p_hold=d.pose.p,
                        q_hold=d.pose.q, w_hold=d.wrench.y)
 
 
-def is_aligned(params: PolicyParams, label) -> jnp.ndarray:
+def is_aligned(params: Params, label) -> jnp.ndarray:
     """Whether a (filtered) DDVFA label means ALIGNED."""
     label = jnp.asarray(label)
     return jnp.where(params.aligned_label < 0, label >= 0, label == params.aligned_label)
 
 
-def step(params: PolicyParams, state: PolicyState, label, p_ee, q_ee, dt):
-    """Advance the policy by one control tick of ``dt`` s.
-
-    Args:
-      label: int, the median-filtered DDVFA category of this tick (-1 = mismatch).
-      p_ee, q_ee: measured EE pose ``(3,)``, ``(4,)`` (start of the insertion wDMP, lever arm).
-    Returns:
-      ``(state, PolicyOutput)``.
-    """
-    p_ee, q_ee = trailing("p_ee", p_ee, (3,)), trailing("q_ee", q_ee, (4,))
+def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
+    """Advance the policy by one control tick of ``params.dt`` s."""
+    label, dt = inputs.label, params.dt
+    p_ee, q_ee = trailing("p_ee", inputs.p_ee, (3,)), trailing("q_ee", inputs.q_ee, (4,))
     S = state.stage
     cfg = params.dmp_config
     t_st = state.t_stage + dt
@@ -193,7 +199,7 @@ def step(params: PolicyParams, state: PolicyState, label, p_ee, q_ee, dt):
     # After a retreat the hold pose is the retreated pose.
     p_hold = jnp.where(retreat_done, p_retreat, p_hold)
 
-    new = PolicyState(stage=nxt, t_stage=jnp.where(changed, 0.0, t_st).astype(state.t_stage.dtype), t=t_abs,
+    new = State(stage=nxt, t_stage=jnp.where(changed, 0.0, t_st).astype(state.t_stage.dtype), t=t_abs,
                       attempt=state.attempt + retry.astype(jnp.int32), n_aligned=jnp.where(changed, 0, n_al),
                       dmp=dmp_state, p_hold=p_hold, q_hold=q_hold, w_hold=w_hold)
-    return new, PolicyOutput(p_ref=p_ref, q_ref=q_ref, wrench=w_ref, n_d=n_d, stage=S, transition=changed)
+    return new, Outputs(p_ref=p_ref, q_ref=q_ref, wrench=w_ref, n_d=n_d, stage=S, transition=changed)
