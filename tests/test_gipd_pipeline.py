@@ -212,7 +212,7 @@ def test_tour_notebook_runs(run_dir):
     os.environ["CMPJAX_RUN"] = str(run_dir)
     os.environ["CMPJAX_TOUR_TRIALS"] = "2"
     try:
-        nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+        nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
     finally:
         os.environ.pop("CMPJAX_RUN")
         os.environ.pop("CMPJAX_TOUR_TRIALS")

@@ -122,9 +122,25 @@ def test_presets_load_from_the_installed_package_and_every_value_takes_effect(tm
     assert {"gipd/default", "gipd/medium", "gipd/full", "sweep/default", "sweep/full"} <= set(out)
     for name, r in out.items():
         assert r["ok"], name
-        assert os.path.join("cmpjax", "configs") in r["path"], r["path"]
     with pytest.raises(ConfigError, match="no preset 'doesnotexist' for gipd; presets: default, full, medium"):
         presets.path("gipd", "doesnotexist")
+
+
+def test_a_non_editable_install_finds_its_presets(tmp_path):
+    """``pip install .`` (no checkout on the path): the presets come from the installed package."""
+    root = os.path.join(os.path.dirname(__file__), "..")
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), root],
+                   check=True, capture_output=True)
+    code = ("import cmpjax, json\n"
+            "from cmpjax.harness import config, presets\n"
+            "from cmpjax.methods.gipd.config import GIPDConfig\n"
+            "p = presets.path('gipd', 'full')\n"
+            "print(json.dumps([cmpjax.__file__, str(p), config.parse(GIPDConfig, p).eval.nominal_trials]))")
+    env = dict(os.environ, PYTHONPATH=str(site))
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True)
+    pkg, preset, trials = json.loads(out.stdout.strip().splitlines()[-1])
+    assert pkg.startswith(str(site)) and preset.startswith(str(site)) and trials == 500
 
 
 def test_full_preset_selects_checkpoints_on_validation_worlds():
@@ -304,3 +320,62 @@ def test_registries_list_and_refuse_unknown_names():
     for spec in TASKS:   # every registered task's conditions exist in its scene
         from cmpjax.sim.tasks import get_task
         assert set(spec.conditions) <= set(get_task(spec.name).conditions), spec.name
+
+
+def test_progress_logs_eta_lines_off_a_terminal():
+    from cmpjax.harness.stages import Progress
+    lines = []
+    with Progress(4, "rollout", lines.append, every_s=0.0) as p:
+        for _ in range(4):
+            p.update(1)
+    assert len(lines) == 4 and lines[-1].startswith("  [rollout] 4/4") and "ETA 0 s" in lines[-1]
+    quiet = []
+    with Progress(3, "short", quiet.append) as p:      # shorter than every_s: no lines
+        for _ in range(3):
+            p.update(1)
+    assert quiet == []
+
+
+def test_ctrl_c_and_failures_leave_a_resumable_run_and_say_how(tmp_path, monkeypatch, capsys):
+    """An experiment interrupted after its first stage: exit 130, the hint names --resume RUN, and
+    --resume finishes without rerunning the finished stage; a failing stage says the same."""
+    import types
+    from cmpjax.harness import cli
+    calls = []
+    mod = types.ModuleType("fake_experiment")
+
+    @dataclass(frozen=True)
+    class Schema:
+        seed: int = 0
+        interrupt: bool = False
+
+    def run(cfg, run_dir, runner, log):
+        runner.run("first", lambda: calls.append("first") or 1)
+        if cfg.interrupt and "ctrl-c" not in calls:
+            calls.append("ctrl-c")
+            raise KeyboardInterrupt
+        runner.run("second", lambda: calls.append("second") or 2)
+
+    mod.Schema, mod.run, mod.plan = Schema, run, lambda cfg: ["first", "second"]
+    monkeypatch.setitem(sys.modules, "fake_experiment", mod)
+    exp = cli.Experiment(name="fake", prog="fake", presets="gipd", schema="fake_experiment:Schema",
+                         description="a fake", run="fake_experiment:run", plan="fake_experiment:plan")
+    (tmp_path / "p.yaml").write_text("seed: 1\n")
+    with pytest.raises(SystemExit) as e:
+        cli.entry(exp, ["--out", str(tmp_path), "--config", str(tmp_path / "p.yaml"), "interrupt=true"])
+    assert e.value.code == 130
+    run_dir = runs.latest_run_dir(tmp_path, "fake")
+    assert f"fake --resume {run_dir}" in open(os.path.join(run_dir, "log.txt")).read()
+    assert cli.main(exp, ["--out", str(tmp_path), "--resume"]) == run_dir
+    assert calls == ["first", "ctrl-c", "second"]          # the finished stage did not run again
+
+    def broken(cfg, run_dir, runner, log):
+        raise RuntimeError("expert demonstrations failed")
+    mod.run = broken
+    with pytest.raises(RuntimeError):
+        cli.main(exp, ["--out", str(tmp_path), "--config", str(tmp_path / "p.yaml")])
+    log = open(os.path.join(runs.latest_run_dir(tmp_path, "fake"), "log.txt")).read()
+    assert "failed: RuntimeError: expert demonstrations failed" in log and "--resume" in log
+    with pytest.raises(SystemExit) as e:
+        cli.entry(exp, ["--out", str(tmp_path), "--config", str(tmp_path / "p.yaml"), "sead=1"])
+    assert e.value.code == 2 and "unknown config key 'sead'" in capsys.readouterr().err

@@ -127,13 +127,15 @@ def copy_stages(src_run: str, dst_run: str, names, patterns, subdir: str = "data
 
 
 class Progress:
-    """Progress of a long loop with an ETA: a tqdm bar on a terminal, else a log line per update.
+    """Progress of a long loop with an ETA: a tqdm bar on a terminal, else a log line every
+    ``every_s`` seconds (none for a loop shorter than that).
 
     ``with Progress(total, "train gipd", log) as p: ... p.update(k, "loss 0.1")``."""
 
     def __init__(self, total: int, desc: str, log: Callable[[str], None] = print, every_s: float = 10.0):
         self.total, self.desc, self.log, self.every_s = int(total), desc, log, every_s
-        self.n, self.t0, self.last = 0, time.time(), 0.0
+        self.n, self.t0 = 0, time.time()
+        self.last = self.t0
         self.bar = None
         if sys.stderr.isatty():
             from tqdm import tqdm
@@ -150,7 +152,7 @@ class Progress:
                 self.bar.set_postfix_str(note)
             return
         now = time.time()
-        if now - self.last >= self.every_s or self.n >= self.total:
+        if now - self.last >= self.every_s or (self.n >= self.total and now - self.t0 >= self.every_s):
             self.last = now
             el = now - self.t0
             eta = el / self.n * (self.total - self.n) if self.n else float("nan")

@@ -128,7 +128,7 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
             key: jax.Array, impedance_params: ImpedanceParams, sensing_params: SensingParams | None = None,
             controller_fn: Callable | None = None, policy_state0: Pytree = (), executor_state0: Pytree = (),
             states_batched: bool = False, duration_s: float | None = None, log_every: int = 1,
-            scan: bool | None = None) -> RolloutResult:
+            scan: bool | None = None, progress: Callable[[int, int], None] | None = None) -> RolloutResult:
     """Run a closed-loop batch of ``B = physics.qpos0.shape[0]`` worlds.
 
     Args:
@@ -151,6 +151,8 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
       log_every: log one tick in ``log_every``; must divide ``policy_dt / control_dt``.
       scan: run as one jitted nested ``lax.scan`` (default: ``backend.is_jax``); False runs the
         Python loop over jitted ticks, which also works with ``mjx`` (short compiles, for tests).
+      progress: ``(policy steps done, total)``, called after every policy step of the Python loop
+        (a scanned rollout is one call: no progress inside it).
 
     Returns:
       RolloutResult.
@@ -177,7 +179,7 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
         if not backend.is_jax:
             raise ValueError(f"scan=True needs a JAX backend, got {backend.name!r}")
         return _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt)
-    return _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt)
+    return _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, progress)
 
 
 _CACHE: dict = {}
@@ -258,7 +260,7 @@ def _stack_logs(logs, failed, reason):
     return RolloutLog(failed=failed, reason=reason, **stacked)
 
 
-def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt):
+def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, progress=None):
     tick_fn, policy = fns["tick_jit"], fns["policy_jit"]
     obs = backend.observe(worlds)
     carry = fns["init_carry"](obs, hp)
@@ -280,6 +282,8 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
                 reason.append(st.reason)
             worlds = backend.step_control(worlds, tau, jt if jt.shape[-1] else None)
             obs = backend.observe(worlds)
+        if progress is not None:
+            progress(p + 1, n_policy)
     return fns["finish"](_stack_logs(logs, np.stack(failed, 1), np.stack(reason, 1)), obs, carry,
                          backend.status(worlds))
 

@@ -138,10 +138,13 @@ class Context:
         t0 = time.time()
         es0 = _batched(self.exec_init(), B) if executor_state0 is None else executor_state0
         physics, policy_state0, es0 = sharding.shard_worlds((physics, policy_state0, es0), self.mesh, B)
-        res = rollout.rollout(self.backend(condition), self.task, physics, policy_fn,
-                              executor_fn or self.executor_fn, key=self.key_for(key_name or label),
-                              impedance_params=self.imp, policy_state0=policy_state0, executor_state0=es0,
-                              states_batched=True, log_every=LOG_EVERY, duration_s=self.cfg.episode_s)
+        steps = max(1, int(round((self.cfg.episode_s or self.task.max_time_s) / self.task.policy_dt)))
+        with hstages.Progress(steps, f"{label}: policy steps", self.log) as bar:
+            res = rollout.rollout(self.backend(condition), self.task, physics, policy_fn,
+                                  executor_fn or self.executor_fn, key=self.key_for(key_name or label),
+                                  impedance_params=self.imp, policy_state0=policy_state0, executor_state0=es0,
+                                  states_batched=True, log_every=LOG_EVERY, duration_s=self.cfg.episode_s,
+                                  progress=lambda done, total: bar.update(1))
         eps = from_rollout(res, LOG_EVERY * self.task.control_dt, self.ticks // LOG_EVERY)
         self.log(f"  [{label}] {B} worlds x {eps.tcp_pos.shape[1] * eps.log_dt:.1f} s ({condition}) in "
                  f"{time.time() - t0:.0f} s: {int(eps.success.sum())}/{B} successful")
