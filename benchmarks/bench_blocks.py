@@ -63,7 +63,7 @@ def bench_gp(sizes, n_query, n_out, reps):
         X = _random_poses(rng, n + n_query)
         Xt, Xq = X[:n], X[n:]
         Y = jnp.asarray(rng.normal(size=(n, n_out)), jnp.float32)
-        post = jax.jit(gp.condition)(hyper, Xt, Y)
+        post = gp.condition(hyper, Xt, Y)
         t_ours = _time(lambda: predict(post, Xq), reps)
         with jax.enable_x64(True):  # float32 Gram matrices of ~1000 poses are not PD to potrf
             X64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), X)

@@ -28,9 +28,11 @@ def _rotmat(q):
 def gip_rollout_figure(eps, index: int, path: str, title: str = "GIPD rollout", every: int = 10) -> None:
     """Write a PNG of episode ``index`` of an :class:`~cmpjax.methods.gipd.episodes.Episodes`.
 
-    Top-left: x-z path with tool frames and stiffness ellipses (every ``every`` log entries), the
-    interaction direction (pink) and the opposing force along it (orange) where the gate is on.
-    Right: ``f_c``, ``rho`` and ``A``/``Z`` over time.
+    Left: x-z path with tool frames (x red, z blue) and commanded stiffness ellipses (green; long
+    axis = compliant direction) every ``every`` log entries, and the measured contact force
+    direction (orange) where the admittance gate is on. Right: ``|f|`` with the gate's on-intervals
+    shaded, the correction ``rho``, and the timing predictors ``A`` (admittance required), ``Z``
+    (completion) beside the task progress. The title names the trial and its outcome.
     """
     p, q, K = eps.tcp_pos[index], eps.tcp_quat[index], eps.ref_K[index]
     f = eps.wrench[index, :, :3]
@@ -54,22 +56,29 @@ def gip_rollout_figure(eps, index: int, path: str, title: str = "GIPD rollout", 
         if gate[i]:
             n = -f[i] / max(np.linalg.norm(f[i]), 1e-9)
             ax.arrow(p[i, 0], p[i, 2], 0.012 * n[0], 0.012 * n[2], color="orange", width=1e-4)
+    from matplotlib.lines import Line2D
     ax.set_xlabel("x [m]")
     ax.set_ylabel("z [m]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"{title}: tool frames, stiffness ellipses (x-z)")
-    ax.legend(loc="best", fontsize=7)
+    outcome = "success" if bool(eps.success[index]) else f"failed: {eps.failure_reasons()[index]}"
+    ax.set_title(f"{title}, trial {index} ({outcome})", fontsize=10)
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [Line2D([], [], color="r", lw=0.8, label="tool x axis"), Line2D([], [], color="b", lw=0.8, label="tool z axis"),
+                Line2D([], [], color="tab:green", lw=0.6, label="stiffness ellipse (x-z)"),
+                Line2D([], [], color="orange", lw=1.2, label="contact force direction")]
+    ax.legend(handles=handles, loc="best", fontsize=7)
     ax2 = fig.add_subplot(3, 2, 2)
     ax2.plot(t, np.linalg.norm(f, axis=-1), label="|f| [N]")
-    ax2.fill_between(t, 0, np.where(gate, np.linalg.norm(f, axis=-1).max(), 0), color="tab:cyan", alpha=0.2)
+    ax2.fill_between(t, 0, np.where(gate, np.linalg.norm(f, axis=-1).max(), 0), color="tab:cyan", alpha=0.2,
+                     label="admittance gate on")
     ax2.legend(fontsize=7)
     ax3 = fig.add_subplot(3, 2, 4)
     ax3.plot(t, 1e3 * eps.rho[index], label="rho [mm]")
     ax3.legend(fontsize=7)
     ax4 = fig.add_subplot(3, 2, 6)
-    ax4.plot(t, eps.A[index], label="A (admittance)")
-    ax4.plot(t, eps.Z[index], label="Z (complete)")
-    ax4.plot(t, eps.progress[index], label="progress")
+    ax4.plot(t, eps.A[index], label="A: admittance required (predicted)")
+    ax4.plot(t, eps.Z[index], label="Z: task complete (predicted)")
+    ax4.plot(t, eps.progress[index], label="task progress (simulator)")
     ax4.set_xlabel("t [s]")
     ax4.legend(fontsize=7)
     fig.tight_layout()

@@ -17,6 +17,11 @@ from cmpjax.eval import tables
 from cmpjax.eval.metrics import wilson_interval
 
 
+# Failure reasons' colours in the stacked outcome bars (green is kept for success).
+FAILURE_COLOURS = ["tab:orange", "tab:red", "tab:purple", "tab:brown", "tab:gray", "tab:pink", "tab:olive",
+                   "tab:cyan", "tab:blue"]
+
+
 def count(items: Sequence[str]) -> dict[str, int]:
     """``{reason: number of trials}`` in first-seen order."""
     return dict(Counter(items))
@@ -80,16 +85,18 @@ def comparison_figure(cells: Mapping[str, Mapping[str, dict]], path: str, title:
                      key=lambda r: (r != "success", r))
     labels = [f"{names.get(m, m)}\n{c}" for c in conds for m in methods if m in cells[c]]
     bottom = np.zeros(len(labels))
-    cmap = plt.get_cmap("tab10")
-    for i, r in enumerate(reasons):
+    failures = iter(FAILURE_COLOURS * (1 + len(reasons) // len(FAILURE_COLOURS)))
+    for r in reasons:
         frac = np.array([cells[c][m]["reasons"].get(r, 0) / max(1, cells[c][m]["n"])
                          for c in conds for m in methods if m in cells[c]])
-        ax2.bar(range(len(labels)), frac, 0.7, bottom=bottom, label=r, color="tab:green" if r == "success" else cmap(i % 10))
+        ax2.bar(range(len(labels)), frac, 0.7, bottom=bottom, label=r,
+                color="tab:green" if r == "success" else next(failures))
         bottom += frac
     ax2.set_xticks(range(len(labels)), labels, fontsize=8)
     ax2.set_ylabel("fraction of trials")
     ax2.set_ylim(0, 1.05)
     ax2.legend(title="outcome", fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    fig.suptitle(title)
+    import textwrap
+    fig.suptitle(textwrap.fill(title, 110), fontsize=9)
     fig.tight_layout()
     save_png(fig, path)

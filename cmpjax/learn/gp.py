@@ -10,8 +10,18 @@ where ``d`` depends on the relative pose ``x^* x'`` only, so the kernel is left-
 outputs (e.g. ``N_basis x 6`` wrench weights) share the kernel and hyperparameters: one Cholesky
 factor of ``K + sigma_n^2 I`` serves every output (eqs. 15-16). Hyperparameters are fitted by
 maximising the log marginal likelihood (summed over outputs) with optax. The predicted weights give
-the wrench profile by eq. 17 (:func:`reconstruct_wrench`). The array functions are jitted (shape
-errors still raise ``ValueError`` at trace time).
+the wrench profile by eq. 17 (:func:`reconstruct_wrench`), in the DoF-major ``(6, N_basis)`` layout
+of :mod:`cmpjax.primitives.wrench_primitive` (its ``flatten_weights`` are the GP's targets). The
+array functions are jitted (shape errors still raise ``ValueError`` at trace time).
+
+**Positive definiteness.** A squared-exponential of a non-Euclidean distance is not a positive
+definite kernel in general, and eq. 14's SE(3) distance is no exception: the Gram matrix of many
+poses has negative eigenvalues, so ``K + sigma_n^2 I`` can have no Cholesky factor. Conditioning
+therefore shifts the spectrum (a reconstruction, the paper is silent): ``A = K + (sigma_n^2 + j) I``
+with the jitter ``j = max(0, -lambda_min(K)) (1 + 1e-6) + 1e-9 sigma_f^2``, i.e. the GP of the
+kernel ``k + j delta`` (white noise raised by ``j``), which is positive definite on the training
+set. ``j`` is 0 up to the floor whenever ``K`` is positive semi-definite (e.g. six well-separated
+training poses, the paper's setting), and it is stored in :class:`GPPosterior` (``jitter``).
 """
 from __future__ import annotations
 
@@ -101,12 +111,14 @@ class GPPosterior:
 
     Attributes:
       hyper: :class:`GPHyper`.  X: ``(N, 8)``.  chol: lower factor ``(N, N)``.  alpha: ``(N, D)``.
+      jitter: the spectral shift ``j`` added to the noise variance (see the module docstring).
     """
 
     hyper: GPHyper
     X: jnp.ndarray
     chol: jnp.ndarray
     alpha: jnp.ndarray
+    jitter: jnp.ndarray
 
 
 def _targets(Y, n):
@@ -117,15 +129,55 @@ def _targets(Y, n):
     return Y
 
 
+def jitter(hyper: GPHyper, K) -> jnp.ndarray:
+    """Spectral shift ``max(0, -lambda_min(K)) (1 + 1e-6) + 1e-9 sigma_f^2`` that makes ``K + j I``
+    positive definite (module docstring); no gradient flows through it."""
+    lam = jnp.linalg.eigvalsh(jax.lax.stop_gradient(K))[..., 0]
+    return jax.lax.stop_gradient(jnp.maximum(0.0, -lam) * (1 + 1e-6) + 1e-9 * hyper.signal_var)
+
+
 @jax.jit
-def condition(hyper: GPHyper, X, Y) -> GPPosterior:
-    """Condition the zero-mean GP on ``X (N, 8)`` and targets ``Y (N,)`` or ``(N, ...)`` (flattened to ``(N, D)``)."""
+def _condition(hyper: GPHyper, X, Y) -> GPPosterior:
     X = trailing("X", X, (8,))
     Y = _targets(Y, X.shape[0])
-    A = gram(hyper, X) + hyper.noise_var * jnp.eye(X.shape[0], dtype=X.dtype)
+    K = gram(hyper, X)
+    j = jitter(hyper, K)
+    A = K + (hyper.noise_var + j) * jnp.eye(X.shape[0], dtype=X.dtype)
     L = jnp.linalg.cholesky(A)
     alpha = jax.scipy.linalg.cho_solve((L, True), Y.astype(L.dtype))
-    return GPPosterior(hyper=hyper, X=X, chol=L, alpha=alpha)
+    return GPPosterior(hyper=hyper, X=X, chol=L, alpha=alpha, jitter=j)
+
+
+def check_poses(X, name: str = "X", tol: float = 1e-4) -> None:
+    """``ValueError`` naming the first pose of ``X (N, 8)`` that is not a finite unit dual quaternion
+    (``|r| = 1`` and ``r . d = 0``, DQ-CMP eq. 2). Checks concrete arrays on the host; under a
+    trace (``jit``, ``vmap``) it checks only the shape."""
+    import numpy as np
+    if isinstance(X, jax.core.Tracer):
+        trailing(name, X, (8,))
+        return
+    X = np.asarray(X, np.float64)
+    if X.ndim != 2 or X.shape[-1] != 8 or X.shape[0] < 1:
+        raise ValueError(f"{name} must have shape (N >= 1, 8), got {X.shape}")
+    r, d = X[:, :4], X[:, 4:]
+    bad = ~np.isfinite(X).all(1) | (np.abs(np.linalg.norm(r, axis=1) - 1) > tol) | (np.abs(np.sum(r * d, 1)) > tol)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{name}[{i}] is not a unit dual quaternion (|r| = {np.linalg.norm(r[i]):.6g}, "
+                         f"r.d = {np.sum(r[i] * d[i]):.3g}); normalise it with dual_quaternion.normalize")
+
+
+def condition(hyper: GPHyper, X, Y) -> GPPosterior:
+    """Condition the zero-mean GP on poses ``X (N, 8)`` and targets ``Y (N,)`` or ``(N, ...)``
+    (flattened to ``(N, D)``), DQ-CMP eqs. 15-16, with the jitter rule of the module docstring.
+
+    Raises:
+      ValueError: a pose is not a finite unit dual quaternion, a shape is wrong, or ``Y`` is not finite.
+    """
+    check_poses(X)
+    if not isinstance(Y, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(jnp.asarray(Y)))):
+        raise ValueError("Y (the GP targets) holds NaN or inf")
+    return _condition(hyper, X, Y)
 
 
 @functools.partial(jax.jit, static_argnames="include_noise")
@@ -154,7 +206,7 @@ def predict(post: GPPosterior, Xq, include_noise: bool = False):
 @jax.jit
 def log_marginal_likelihood(hyper: GPHyper, X, Y) -> jnp.ndarray:
     """``sum_d log p(Y[:, d] | X)`` of the zero-mean GP with shared hyperparameters (scalar, nats)."""
-    post = condition(hyper, X, Y)
+    post = _condition(hyper, X, Y)
     Y = _targets(Y, post.X.shape[0]).astype(post.chol.dtype)
     n, D = Y.shape
     data_fit = -0.5 * jnp.sum(Y * post.alpha)
@@ -172,6 +224,7 @@ def fit_hyper(X, Y, init: GPHyper | None = None, steps: int = 200, learning_rate
     Returns:
       ``(hyper, lml (steps,))`` with the objective before each step.
     """
+    check_poses(X)
     X = trailing("X", X, (8,))
     Y = _targets(Y, X.shape[0])
     init = make_hyper(dtype=X.dtype) if init is None else init
@@ -199,7 +252,8 @@ def reconstruct_wrench(weights, s, rbf: basis.RBF) -> jnp.ndarray:
     """Wrench profile from (predicted) weights, DQ-CMP eq. 17: ``f(s) = sum_i psi_i(s) w_i / sum_i psi_i(s)``.
 
     Args:
-      weights: ``(..., N_basis, 6)`` wrench-primitive weights (N, Nm).
+      weights: ``(..., 6, N_basis)`` wrench-primitive weights (N, Nm), DoF-major as in
+        :mod:`cmpjax.primitives.wrench_primitive` (any number of wrench channels in place of 6).
       s: phase ``(T,)`` (or any shape ``S``).
       rbf: the basis layout of the primitive.
 
@@ -207,22 +261,23 @@ def reconstruct_wrench(weights, s, rbf: basis.RBF) -> jnp.ndarray:
       ``(..., *S, 6)`` wrench.
     """
     weights = jnp.asarray(weights)
-    weights = trailing("weights", weights, (rbf.n_basis, weights.shape[-1]))
+    weights = trailing("weights", weights, (weights.shape[-2] if weights.ndim >= 2 else 6, rbf.n_basis))
     psi = basis.normalized(s, rbf)                                               # (*S, N)
-    return jnp.einsum("...nw,tn->...tw", weights, psi.reshape(-1, rbf.n_basis)).reshape(
-        weights.shape[:-2] + jnp.shape(s) + weights.shape[-1:])
+    return jnp.einsum("...wn,tn->...tw", weights, psi.reshape(-1, rbf.n_basis)).reshape(
+        weights.shape[:-2] + jnp.shape(s) + weights.shape[-2:-1])
 
 
 def predict_wrench(post: GPPosterior, x0, s, rbf: basis.RBF, n_wrench: int = 6):
     """GP-predicted wrench-primitive weights at start pose ``x0 (..., 8)`` and their profile (eqs. 15, 17).
 
-    The posterior's outputs must be the flattened ``(N_basis, n_wrench)`` weights.
+    The posterior's outputs must be the DoF-major flattened ``(n_wrench, N_basis)`` weights
+    (``wrench_primitive.flatten_weights``).
 
     Returns:
-      ``(weights (..., N_basis, n_wrench), wrench (..., *S, n_wrench), var (...))``.
+      ``(weights (..., n_wrench, N_basis), wrench (..., *S, n_wrench), var (...))``.
     """
     mean, var = predict(post, x0)
     if mean.shape[-1] != rbf.n_basis * n_wrench:
         raise ValueError(f"posterior has {mean.shape[-1]} outputs, need N_basis*n_wrench={rbf.n_basis * n_wrench}")
-    w = mean.reshape(mean.shape[:-1] + (rbf.n_basis, n_wrench))
+    w = mean.reshape(mean.shape[:-1] + (n_wrench, rbf.n_basis))
     return w, reconstruct_wrench(w, s, rbf), var

@@ -33,19 +33,20 @@ from cmpjax.primitives.phase import phase
 
 @struct.dataclass
 class DQDMPConfig:
-    """Static DQ-DMP hyperparameters.
+    """Static DQ-DMP hyperparameters; the defaults are the paper's experiment (DQ-CMP Sec. V:
+    ``N = 100`` basis functions, ``K = 25``, ``D = sqrt(4 K tau) = 10`` at ``tau = 1``).
 
     Attributes:
       n_basis, alpha_s, overlap: RBF layout and phase decay (eqs. 9-10).
-      damping: ``D`` (eq. 7), 25 by default. stiffness: ``K``; ``None`` gives ``D^2 / 4``.
+      damping: ``D`` (eq. 7), 10 by default. stiffness: ``K``; ``None`` gives ``D^2 / 4`` (25 by default).
       n_substeps: integration substeps per ``step``.
       filter_omega: natural frequency (rad/s) of the critically damped forcing-free tracking filter
         used before learning (reconstruction; ``filter_omega * dt`` should stay below ~1).
     """
-    n_basis: int = struct.field(pytree_node=False, default=20)
+    n_basis: int = struct.field(pytree_node=False, default=100)
     alpha_s: float = struct.field(pytree_node=False, default=4.0)
     overlap: float = struct.field(pytree_node=False, default=0.5)
-    damping: float = struct.field(pytree_node=False, default=25.0)
+    damping: float = struct.field(pytree_node=False, default=10.0)
     stiffness: float | None = struct.field(pytree_node=False, default=None)
     n_substeps: int = struct.field(pytree_node=False, default=4)
     filter_omega: float = struct.field(pytree_node=False, default=60.0)
