@@ -1,6 +1,13 @@
-"""``python -m cmpjax list``: the registered tasks and methods, and the experiments that run them."""
+"""``python -m cmpjax``: the registries, and replaying a trial of a finished run.
+
+    python -m cmpjax list                                   # registered tasks and methods
+    python -m cmpjax replay RUN --method gipd --trial 3 [--condition challenging]
+"""
 from __future__ import annotations
 
+import argparse
+import json
+import os
 import sys
 
 
@@ -19,11 +26,30 @@ def list_registries() -> str:
 
 
 def main(argv: list[str]) -> int:
-    if argv[:1] == ["list"]:
+    ap = argparse.ArgumentParser(prog="python -m cmpjax", description="cmpjax registries and trial replay")
+    sub = ap.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="print the registered tasks and methods")
+    rp = sub.add_parser("replay", help="re-simulate one evaluation trial of a finished run and plot it")
+    rp.add_argument("run", help="a finished run folder (runs/<experiment>/<timestamp>)")
+    rp.add_argument("--method", required=True, help="a method the run evaluated, e.g. gipd")
+    rp.add_argument("--trial", type=int, required=True, help="trial index in that evaluation (from 0)")
+    rp.add_argument("--condition", default="nominal", choices=("nominal", "challenging"))
+    args = ap.parse_args(argv)
+    if args.command == "list":
         print(list_registries())
         return 0
-    print("usage: python -m cmpjax list      # registered tasks and methods", file=sys.stderr)
-    return 2
+    if not os.path.isfile(os.path.join(args.run, "config.yaml")):
+        print(f"python -m cmpjax replay: error: {args.run!r} is not a run folder (no config.yaml)", file=sys.stderr)
+        return 2
+    from cmpjax.harness.cli import EXPECTED
+    from cmpjax.methods.gipd.replay import replay
+    try:
+        out = replay(args.run, args.method, args.trial, args.condition)
+    except EXPECTED as e:
+        print(f"python -m cmpjax replay: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=1))
+    return 0
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import os
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cmpjax.methods.gipd import experiment
@@ -416,3 +417,37 @@ def test_restart_loop_follows_the_validation_scores(monkeypatch):
     assert len(names) == 6 and inc == [None, 3, 3] and sel["selected_restart"] == 2
     names, inc, sel = run([4, 4, 2])
     assert len(names) == 6 and inc == [None, 4, 4] and sel["selected_restart"] == 0
+
+
+def test_checkpoint_diagnostic_help_is_whole():
+    out = _script("gipd_checkpoints").main.__globals__["__doc__"]
+    import subprocess
+    import sys
+    res = subprocess.run([sys.executable, str(ROOT / "experiments" / "gipd_checkpoints.py"), "--help"],
+                         capture_output=True, text=True, check=True)
+    first = " ".join(out.split("\n\n")[0].split())
+    assert " ".join(res.stdout.split()).count(first) == 1
+
+
+@pytest.mark.slow
+def test_boxflip_fr3_runs_through_the_pipeline(tmp_path):
+    """The FR3 variant of BoxFlip, a registered task, through every GIPD stage (slow: the 7-DoF arm's rollouts)."""
+    d = Path(experiment.main("boxflip_fr3", ["--out", str(tmp_path), *[a for a in TINY if not a.startswith("episode_s")],
+                                             "demos.n=4", "eval.plot=false"]))
+    m = json.loads((d / "metrics.json").read_text())
+    assert m["task"] == "boxflip_fr3" and set(m["eval"]["challenging"]) == {"gipd", "acp", "dp"}
+    assert "heavy" in (d / "tables.md").read_text()
+
+
+def test_replay_reproduces_a_logged_trial(run_dir):
+    """``python -m cmpjax replay`` re-simulates DP's nominal trial 1 from the saved config and
+    weights: the same TCP path as the logged evaluation, bit for bit, and a plot."""
+    from cmpjax.__main__ import main
+    from cmpjax.methods.gipd.episodes import Episodes
+    from cmpjax.methods.gipd.replay import replay
+    out = replay(str(run_dir), "dp", 1)
+    assert out["matches_log"] and out["max_abs_diff_m"] == 0.0 and Path(out["png"]).is_file()
+    logged = Episodes.load(run_dir / "data" / "eval_dp_nominal.npz")
+    assert out["success"] == bool(logged.success[1]) and out["reason"] == logged.failure_reasons()[1]
+    np.testing.assert_array_equal(Episodes.load(out["npz"]).wrench[0], logged.wrench[1])
+    assert main(["replay", str(run_dir), "--method", "dp", "--trial", "5"]) == 2      # 2 trials only

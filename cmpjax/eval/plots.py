@@ -117,3 +117,36 @@ def sweep_figure(rows, variables, path: str, title: str) -> None:
     fig.suptitle(title)
     fig.tight_layout()
     save_png(fig, path, dpi=120)
+
+
+def trial_figure(eps, index: int, path: str, title: str) -> None:
+    """One trial of an :class:`~cmpjax.methods.gipd.episodes.Episodes` over time, PNG at ``path``:
+    TCP position against the commanded reference (m), the sensed force (N), the commanded
+    stiffness's eigenvalues (N/m), and the gate signals (admittance gate, ``A``, ``Z``, task progress)."""
+    t = np.arange(eps.tcp_pos.shape[1]) * eps.log_dt
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    for k, (c, name) in enumerate(zip(("tab:blue", "tab:orange", "tab:green"), "xyz")):
+        axes[0].plot(t, eps.tcp_pos[index, :, k], color=c, label=f"TCP {name}")
+        axes[0].plot(t, eps.ref_pos[index, :, k], color=c, ls="--", lw=0.8, label=f"reference {name}")
+    axes[0].set_ylabel("position [m]")
+    axes[0].legend(fontsize=7, ncol=3)
+    for k, name in enumerate("xyz"):
+        axes[1].plot(t, eps.wrench[index, :, k], label=f"f{name}")
+    axes[1].plot(t, np.linalg.norm(eps.wrench[index, :, :3], axis=-1), color="k", lw=0.8, label="|f|")
+    axes[1].set_ylabel("sensed force [N]")
+    axes[1].legend(fontsize=7, ncol=4)
+    eig = np.linalg.eigvalsh(eps.ref_K[index])
+    for k in range(3):
+        axes[2].plot(t, eig[:, k], label=f"eigenvalue {k + 1}")
+    axes[2].set_ylabel("commanded stiffness [N/m]")
+    axes[2].legend(fontsize=7, ncol=3)
+    for name, y in (("admittance gate", eps.gate[index]), ("A: admittance required (predicted)", eps.A[index]),
+                    ("Z: task complete (predicted)", eps.Z[index]), ("task progress (simulator)", eps.progress[index])):
+        axes[3].plot(t, y, label=name)
+    axes[3].set_ylabel("gate signals")
+    axes[3].set_xlabel("t [s]")
+    axes[3].legend(fontsize=7, ncol=2)
+    outcome = "success" if bool(eps.success[index]) else f"failed: {eps.failure_reasons()[index]}"
+    fig.suptitle(f"{title} ({outcome})", fontsize=10)
+    fig.tight_layout()
+    save_png(fig, path)

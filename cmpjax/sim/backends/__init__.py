@@ -7,7 +7,7 @@
 ``scene``, ``index``, ``model`` (nominal ``MjModel``). ``auto`` picks ``mjx`` when JAX has a GPU.
 
 JAX is imported on first use, not here: the ``mujoco`` backend's worker processes import
-``backends.mujoco_worlds`` (numpy + MuJoCo only) and start in ~0.5 s instead of ~2 s.
+``backends.mujoco_worlds`` (numpy + MuJoCo only) and start without importing JAX.
 """
 from __future__ import annotations
 

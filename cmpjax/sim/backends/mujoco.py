@@ -12,7 +12,7 @@ Parallelism (``parallel=``):
       the GIL between MuJoCo calls, so it stops scaling at a few threads.
   ``"process"``: ``n_threads`` worker processes, each stepping a fixed slice of the batch
       in a memory-mapped buffer shared with this process (no copies; one pipe message per worker
-      per tick). Scales with cores; the workers start in ~0.5 s. Only the worlds of the latest
+      per tick). Scales with cores; the workers start without JAX. Only the worlds of the latest
       ``reset`` can be stepped.
 
 Health: a world whose step made MuJoCo reset it (bad qpos/qvel/qacc: non-finite or > 1e10),
