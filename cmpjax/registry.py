@@ -46,7 +46,3 @@ class Registry(Generic[E]):
     def __iter__(self) -> Iterator[E]:
         self._load()
         return iter(list(self._entries.values()))
-
-    def __contains__(self, name: str) -> bool:
-        self._load()
-        return name in self._entries

@@ -73,7 +73,6 @@ def test_results_unchanged_by_the_harness_move(run_dir):
     """The same tiny run before the experiment harness (commit e7503e5, dict configs, string
     dispatch; its outputs in tests/data/gipd_tiny_golden.json) and now: the same trained weights
     and the same per-trial outcomes and trajectories."""
-    import glob
     import jax
     import numpy as np
     from cmpjax.io import checkpoints
@@ -420,12 +419,14 @@ def test_restart_loop_follows_the_validation_scores(monkeypatch):
 
 
 def test_checkpoint_diagnostic_help_is_whole():
-    out = _script("gipd_checkpoints").main.__globals__["__doc__"]
+    """--help of experiments/gipd_checkpoints.py shows its docstring's whole first paragraph."""
+    import ast
     import subprocess
     import sys
-    res = subprocess.run([sys.executable, str(ROOT / "experiments" / "gipd_checkpoints.py"), "--help"],
-                         capture_output=True, text=True, check=True)
-    first = " ".join(out.split("\n\n")[0].split())
+    script = ROOT / "experiments" / "gipd_checkpoints.py"
+    doc = ast.get_docstring(ast.parse(script.read_text()))
+    res = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, check=True)
+    first = " ".join(doc.split("\n\n")[0].split())
     assert " ".join(res.stdout.split()).count(first) == 1
 
 

@@ -93,9 +93,9 @@ def test_saved_config_round_trip_and_overrides(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------- presets
-def test_presets_load_from_the_installed_package_and_every_value_takes_effect(tmp_path):
-    """The presets are read through importlib.resources from the package (not a checkout's
-    configs/ folder: run from an empty working directory), and each YAML value reaches the config."""
+def test_every_preset_loads_from_any_working_directory_and_every_value_takes_effect(tmp_path):
+    """Every shipped preset is found through importlib.resources from an empty working directory
+    (the non-editable install is the next test) and each of its YAML values reaches the config."""
     code = textwrap.dedent("""
         import json, yaml
         from cmpjax.harness import config, presets

@@ -18,7 +18,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Sequence
 
 from cmpjax.harness import config as hconfig
 from cmpjax.harness import presets
@@ -88,7 +88,7 @@ def resolve_run_dir(out: str, name: str, resume: str) -> str:
     return run_dir
 
 
-def main(exp: Experiment, argv: Sequence[str] | None = None, log_factory: Callable[[str], Callable] = runs.Tee) -> str:
+def main(exp: Experiment, argv: Sequence[str] | None = None) -> str:
     """Parse ``argv``, open the run folder and run the experiment; returns the run folder.
 
     Raises:
@@ -118,7 +118,7 @@ def main(exp: Experiment, argv: Sequence[str] | None = None, log_factory: Callab
             _resolve(exp.check_reuse)(reuse, cfg)
         run_dir = runs.new_run_dir(args.out, exp.name)
         runs.atomic_write_text(os.path.join(run_dir, "config.yaml"), hconfig.to_yaml(cfg))
-    log = log_factory(os.path.join(run_dir, "log.txt"))
+    log = runs.Tee(os.path.join(run_dir, "log.txt"))
     log(f"[{exp.prog}] preset={args.config} run={run_dir}")
     from cmpjax.harness.stages import StageRunner
     from cmpjax.io import compile_cache

@@ -69,12 +69,6 @@ class StageRunner:
             log(f"[rerun] dropped stages {', '.join(dropped)}")
         self.t0 = time.time()
 
-    def result(self, name: str) -> Any:
-        """The stored result of finished stage ``name`` (RunError if it has not run)."""
-        if name not in self.done:
-            raise RunError(f"stage {name!r} has not finished in {self.run_dir}")
-        return self.done[name]["result"]
-
     def run(self, name: str, fn: Callable[[], Any], outputs: Sequence[str] = ()) -> Any:
         where = f"[stage {self.plan.index(name) + 1}/{len(self.plan)}]" if name in self.plan else "[stage]"
         if name in self.done:
@@ -130,7 +124,7 @@ class Progress:
     """Progress of a long loop with an ETA: a tqdm bar on a terminal, else a log line every
     ``every_s`` seconds (none for a loop shorter than that).
 
-    ``with Progress(total, "train gipd", log) as p: ... p.update(k, "loss 0.1")``."""
+    ``with Progress(total, "rollout", log) as p: ... p.update(1)``."""
 
     def __init__(self, total: int, desc: str, log: Callable[[str], None] = print, every_s: float = 10.0):
         self.total, self.desc, self.log, self.every_s = int(total), desc, log, every_s
@@ -144,19 +138,17 @@ class Progress:
     def __enter__(self):
         return self
 
-    def update(self, k: int = 1, note: str = "") -> None:
+    def update(self, k: int = 1) -> None:
         self.n += k
         if self.bar is not None:
             self.bar.update(k)
-            if note:
-                self.bar.set_postfix_str(note)
             return
         now = time.time()
         if now - self.last >= self.every_s or (self.n >= self.total and now - self.t0 >= self.every_s):
             self.last = now
             el = now - self.t0
             eta = el / self.n * (self.total - self.n) if self.n else float("nan")
-            self.log(f"  [{self.desc}] {self.n}/{self.total}, {el:.0f} s elapsed, ETA {eta:.0f} s" + (f"; {note}" if note else ""))
+            self.log(f"  [{self.desc}] {self.n}/{self.total}, {el:.0f} s elapsed, ETA {eta:.0f} s")
 
     def __exit__(self, *exc):
         if self.bar is not None:

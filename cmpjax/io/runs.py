@@ -12,7 +12,7 @@ import datetime as _dt
 import json
 import os
 import tempfile
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

@@ -29,6 +29,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -152,7 +153,6 @@ def check_poses(X, name: str = "X", tol: float = 1e-4) -> None:
     """``ValueError`` naming the first pose of ``X (N, 8)`` that is not a finite unit dual quaternion
     (``|r| = 1`` and ``r . d = 0``, DQ-CMP eq. 2). Checks concrete arrays on the host; under a
     trace (``jit``, ``vmap``) it checks only the shape."""
-    import numpy as np
     if isinstance(X, jax.core.Tracer):
         trailing(name, X, (8,))
         return

@@ -124,6 +124,12 @@ def _world_keys(key, i, B):
     return jax.random.split(jax.random.fold_in(key, i), B)
 
 
+def policy_steps(task, duration_s: float | None = None) -> int:
+    """Policy steps of an episode of ``duration_s`` s (default ``task.max_time_s``), at least one."""
+    duration_s = task.max_time_s if duration_s is None else duration_s
+    return max(1, int(round(duration_s / task.policy_dt)))
+
+
 def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable, executor_fn: Callable, *,
             key: jax.Array, impedance_params: ImpedanceParams, sensing_params: SensingParams | None = None,
             controller_fn: Callable | None = None, policy_state0: Pytree = (), executor_state0: Pytree = (),
@@ -162,8 +168,7 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
         raise ValueError(f"policy_dt {task.policy_dt} must be a multiple of control_dt {task.control_dt}")
     if log_every < 1 or ticks % log_every:
         raise ValueError(f"log_every must divide policy_dt / control_dt = {ticks}, got {log_every}")
-    duration_s = task.max_time_s if duration_s is None else duration_s
-    n_policy = max(1, int(round(duration_s / task.policy_dt)))
+    n_policy = policy_steps(task, duration_s)
     B = physics.qpos0.shape[0]
     if sensing_params is None:
         sensing_params = sensing.sensing_params(dt=task.control_dt)

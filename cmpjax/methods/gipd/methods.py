@@ -45,7 +45,8 @@ def checkpoint_model(model, mgr: checkpoints.Manager, step: int):
     return model.replace(variables=jax.tree_util.tree_map(lambda r, v: jnp.asarray(r, v.dtype), raw, model.variables))
 
 
-def _batched(tree, B):
+def batched(tree, B):
+    """``tree`` (one world) broadcast to a leading ``(B,)`` world axis."""
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)), tree)
 
 
@@ -155,7 +156,7 @@ class DiffusionMethod:
             fn = ex.dp_policy(ctx.task, model, ctx.ticks, ctx.task.control_dt, cfg.dp.stiffness,
                               steps=cfg.policy.ddim_steps)
             K0 = cfg.dp.stiffness / pc.k_ref * jnp.eye(3)
-        ps0 = _batched(ex.init_boundary_state(pc.h_o, pc.obs_dim, K0, n0), n_worlds)
+        ps0 = batched(ex.init_boundary_state(pc.h_o, pc.obs_dim, K0, n0), n_worlds)
         return fn, ps0, None, None
 
 
@@ -177,7 +178,7 @@ class ACPMethod:
     def policy(self, ctx, model, n_worlds: int):
         init, fn = acp_lib.make_executor(model.replace(sample_steps=ctx.cfg.policy.ddim_steps), ctx.cfg.acp,
                                          ctx.cfg.impedance.k_rot, ctx.task, ctx.cfg.policy.clip_stiffness)
-        return hold, jnp.zeros((n_worlds,)), fn, _batched(init(), n_worlds)
+        return hold, jnp.zeros((n_worlds,)), fn, batched(init(), n_worlds)
 
 
 def hold(ps, obs, key):

@@ -40,7 +40,8 @@ from cmpjax.methods.gipd import execution as ex
 from cmpjax.methods.gipd import labels as glabels
 from cmpjax.methods.gipd.config import GIPDConfig
 from cmpjax.methods.gipd.episodes import LOG_EVERY, Episodes, from_rollout
-from cmpjax.methods.gipd.methods import checkpoint_model, hold, restart_tag
+from cmpjax.methods.gipd.methods import batched, checkpoint_model, hold, restart_tag
+from cmpjax.harness import results as hresults
 from cmpjax.harness.results import count
 from cmpjax.methods.gipd.report import render_report
 from cmpjax.sim import backends, experts, rollout, sharding
@@ -136,9 +137,9 @@ class Context:
         sensor noise) is ``key_for(key_name or label)``."""
         B = int(physics.qpos0.shape[0])
         t0 = time.time()
-        es0 = _batched(self.exec_init(), B) if executor_state0 is None else executor_state0
+        es0 = batched(self.exec_init(), B) if executor_state0 is None else executor_state0
         physics, policy_state0, es0 = sharding.shard_worlds((physics, policy_state0, es0), self.mesh, B)
-        steps = max(1, int(round((self.cfg.episode_s or self.task.max_time_s) / self.task.policy_dt)))
+        steps = rollout.policy_steps(self.task, self.cfg.episode_s)
         with hstages.Progress(steps, f"{label}: policy steps", self.log) as bar:
             res = rollout.rollout(self.backend(condition), self.task, physics, policy_fn,
                                   executor_fn or self.executor_fn, key=self.key_for(key_name or label),
@@ -149,10 +150,6 @@ class Context:
         self.log(f"  [{label}] {B} worlds x {eps.tcp_pos.shape[1] * eps.log_dt:.1f} s ({condition}) in "
                  f"{time.time() - t0:.0f} s: {int(eps.success.sum())}/{B} successful")
         return eps
-
-
-def _batched(tree, B):
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)), tree)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -450,7 +447,7 @@ def stage_eval(ctx: Context, method: str, condition: str, n: int) -> dict:
     """``n`` fresh worlds of ``condition`` with a fixed, trained method."""
     eps = evaluate(ctx, method, condition, n)
     eps.save(ctx.path(f"eval_{method}_{condition}.npz"))
-    return {"success": int(eps.success.sum()), "n": n, "reasons": count(eps.failure_reasons())}
+    return hresults.summary(eps.success, eps.failure_reasons())
 
 
 def write_report(ctx: Context, results: dict) -> str:
