@@ -81,3 +81,31 @@ def test_invalid_input_safe_hold_and_batching():
         si.make_params(k_w=np.ones(5))
     with pytest.raises(ValueError, match="qd"):
         si.torque(p, x, x, jnp.eye(6), jnp.zeros(5))
+
+
+def test_screw_pose_error_in_the_cartesian_impedance(x64):
+    """``impedance_torque(..., pose_error_fn=screw_pose_error)`` is eq. 18 with eq. 19's error: at
+    rest with the identity task inertia it equals ``J^T K xi_w + bias`` built from scipy rotations."""
+    from cmpjax.control import impedance
+    from cmpjax.control.robot_state import RobotState
+    rng = np.random.default_rng(1)
+    R = Rotation.from_rotvec([0.2, -0.4, 0.1])
+    dR = Rotation.from_rotvec([0.3, 0.1, -0.2])
+    p, p_d = np.array([0.4, 0.0, 0.3]), np.array([0.45, -0.02, 0.33])
+    quat = lambda r: r.as_quat()[[3, 0, 1, 2]]
+    J = rng.normal(size=(6, 7))
+    st = RobotState(q=jnp.zeros(7), qd=jnp.zeros(7), tcp_pos=jnp.asarray(p), tcp_quat=jnp.asarray(quat(R)),
+                    tcp_vel=jnp.zeros(6), jac=jnp.asarray(J), mass=jnp.eye(7), bias=jnp.asarray(rng.normal(size=7)),
+                    tau_ext=jnp.zeros(7))
+    ref = impedance.impedance_ref(jnp.asarray(p_d), jnp.asarray(quat(dR * R)), 300.0, 20.0)
+    xi = np.asarray(si.screw_pose_error(st, ref))
+    np.testing.assert_allclose(xi, si.pose_error_world(_dq(p, R), _dq(p_d, dR * R)), atol=1e-12)
+    np.testing.assert_allclose(xi[3:], dR.as_rotvec(), atol=1e-12)    # rotation part: the world rotation vector
+    ip = impedance.impedance_params(type("Info", (), {"n": 7, "kind": "x", "tau_max": [1e9] * 7, "q_home": [0.0] * 7})(),
+                                    null_stiffness=0.0, null_damping=0.0)
+    tau = impedance.impedance_torque(ip, st, ref, pose_error_fn=si.screw_pose_error)
+    K = np.diag([300.0] * 3 + [20.0] * 3)
+    np.testing.assert_allclose(tau, J.T @ (K @ xi) + np.asarray(st.bias), rtol=1e-9, atol=1e-9)
+    # The default (quaternion) error differs from eq. 19's translation part once the pose rotates.
+    tau_q = impedance.impedance_torque(ip, st, ref)
+    assert np.abs(np.asarray(tau_q) - np.asarray(tau)).max() > 1e-3

@@ -163,13 +163,16 @@ def cartesian_damping(K_pos, K_rot, Lam, damping_ratio) -> jnp.ndarray:
                       _block_damping(K_rot, Lam[3:, 3:], damping_ratio))
 
 
-def impedance_torque(params: ImpedanceParams, state: RobotState, ref: ImpedanceRef, tau_prev=None) -> jnp.ndarray:
+def impedance_torque(params: ImpedanceParams, state: RobotState, ref: ImpedanceRef, tau_prev=None,
+                     pose_error_fn=pose_error) -> jnp.ndarray:
     """Cartesian impedance torque (n,) for ONE world (vmap for a batch); see module docstring.
 
     Args:
       params: ImpedanceParams.  state: RobotState (jac (6, n), mass (n, n), bias (n,), q, qd (n,)).
       ref: ImpedanceRef.  tau_prev: (n,) last commanded torque for the rate limit, or None (no rate
         limit). Limits: ``|tau - tau_prev| <= dtau_max * control_dt``, then ``|tau| <= tau_max``.
+      pose_error_fn: ``(state, ref) -> e (6,)`` world-frame pose error ``[translation; rotation]``;
+        default :func:`pose_error`; ``screw_impedance.screw_pose_error`` gives DQ-CMP eq. 19's.
 
     Returns:
       (n,) joint torques [Nm, or N for slides], finite for any input.
@@ -186,7 +189,7 @@ def impedance_torque(params: ImpedanceParams, state: RobotState, ref: ImpedanceR
     M = jnp.where(valid, st.mass, jnp.eye(n, dtype=J.dtype))
     Lam = task_inertia(st.replace(mass=M), params.jac_damping)
     D6 = cartesian_damping(K_pos, K_rot, Lam, params.damping_ratio)
-    e = pose_error(st, rf)
+    e = pose_error_fn(st, rf)
     edot = rf.vel - J @ st.qd
     F = K6 @ e + D6 @ edot + rf.wrench_ff
     tau_task = J.T @ F

@@ -79,6 +79,15 @@ def pose_error_world(x, x_d) -> jnp.ndarray:
     return jnp.concatenate([quaternion.rotate(q, xi[..., :3]), quaternion.rotate(q, xi[..., 3:])], axis=-1)
 
 
+def screw_pose_error(state, ref) -> jnp.ndarray:
+    """DQ-CMP eq. 19's pose error for the Cartesian impedance of :mod:`cmpjax.control.impedance`:
+    ``(RobotState, ImpedanceRef) -> (6,)`` ``[translation-like dual part; rotation]`` in the world
+    frame, from the measured TCP pose to the reference (pass as its ``pose_error_fn``)."""
+    x = dual_quaternion.from_pose(state.tcp_pos, state.tcp_quat)
+    x_d = dual_quaternion.from_pose(ref.pos, ref.quat)
+    return pose_error_world(x, x_d)
+
+
 def wrench(params: ScrewImpedanceParams, x, x_d, twist, f_ff=None, twist_d=None) -> jnp.ndarray:
     """Task-space wrench ``K_w xi_w - D_w (twist - twist_d) + f_ff`` of DQ-CMP eq. 18, ``(..., 6)`` [N; Nm].
 

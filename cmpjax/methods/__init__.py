@@ -37,7 +37,8 @@ class MethodSpec:
 
 
 def _load_entries() -> None:
-    importlib.import_module("cmpjax.methods.gipd.entries")
+    for paper in ("gipd", "dq_cmp"):
+        importlib.import_module(f"cmpjax.methods.{paper}.entries")
 
 
 METHODS: Registry[MethodSpec] = Registry("method", loaders=(_load_entries,))

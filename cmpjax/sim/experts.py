@@ -1,4 +1,4 @@
-"""Scripted privileged experts for the GIPD tasks (stand-ins for kinesthetic demonstrations),
+"""Scripted privileged experts for the task scenes (stand-ins for kinesthetic demonstrations),
 direct replay of their recordings, and a runner that records them through ``sim.rollout``.
 
 Expert interface (pure JAX, ONE world, ``lax.scan``-able; vmap at the call site):
@@ -37,6 +37,7 @@ from cmpjax.sim import backends, rollout
 from cmpjax.sim.tasks import boxflip as _bf
 from cmpjax.sim.tasks import lego as _lego
 from cmpjax.sim.tasks import mcb as _mcb
+from cmpjax.sim.tasks import shoe as _shoe
 from cmpjax.sim.types import SimObs
 
 _ROT_K = 3.0  # rotational stiffness of the tool experts [Nm/rad]
@@ -211,6 +212,58 @@ class LegoExpert:
         wff = jnp.where(phase == 1, -self.f_down, 0.0) * jnp.concatenate([ez, jnp.zeros(3)])
         out = impedance.impedance_ref(ref, quat, K, _ROT_K * jnp.eye(3), wrench_ff=wff)
         return LegoExpertState(phase=phase, ref=ref), out
+
+
+# ------------------------------------------------------------------------------------------------
+# Shoe-sole expert (DQ-CMP's kinesthetic demonstration)
+# ------------------------------------------------------------------------------------------------
+@struct.dataclass
+class PathState:
+    """Start TCP pose ``pos (3,)``, ``quat (4,)`` and start time ``t0 ()`` [s] of a scripted path."""
+
+    pos: jnp.ndarray
+    quat: jnp.ndarray
+    t0: jnp.ndarray
+
+
+def min_jerk(u):
+    """Minimum-jerk time scaling ``10 u^3 - 15 u^4 + 6 u^5`` of ``u`` clipped to [0, 1]."""
+    u = jnp.clip(u, 0.0, 1.0)
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+class ShoeExpert:
+    """The shoe-sole demonstration (kinesthetic stand-in, DQ-CMP Fig. 2b): from the grasp, lift the
+    tab and draw it over the shoe toward the toe while pitching the gripper, on a fixed path through
+    ``via`` to ``goal`` (TCP positions [m]) with minimum-jerk timing over ``duration`` s, tracked
+    stiffly (``k_pos`` N/m, ``k_rot`` Nm/rad) as an operator's hand would, without force feedback."""
+
+    def __init__(self, task, *, duration=4.0, pitch=math.radians(35.0), k_pos=1500.0, k_rot=60.0):
+        self.task, self.duration, self.k_pos, self.k_rot = task, duration, k_pos, k_rot
+        heel, top = _shoe.HEEL_X, _shoe.SHOE_TOP
+        self.via = jnp.array([heel + 0.04, 0.0, top + 0.10])
+        self.goal = jnp.array([heel + _shoe.N_GLUED * _shoe.SEG_L, 0.0, top + 0.26])
+        self.goal_quat = quaternion.multiply(quaternion.exp(jnp.array([0.0, -pitch, 0.0])),
+                                             jnp.asarray(_shoe.TCP_QUAT, jnp.float32))
+
+    def init(self, obs: SimObs) -> PathState:
+        return PathState(pos=obs.robot.tcp_pos, quat=obs.robot.tcp_quat, t0=obs.time)
+
+    def pose(self, s: PathState, t):
+        """Scripted TCP pose ``(pos (3,), quat (4,))`` at time ``t`` [s]."""
+        pts = jnp.stack([s.pos, self.via, self.goal])
+        seg = jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1)
+        arc = min_jerk((t - s.t0) / self.duration) * jnp.sum(seg)
+        first = arc < seg[0]
+        u0 = arc / jnp.maximum(seg[0], 1e-9)
+        u1 = (arc - seg[0]) / jnp.maximum(seg[1], 1e-9)
+        pos = jnp.where(first, pts[0] + u0 * (pts[1] - pts[0]), pts[1] + u1 * (pts[2] - pts[1]))
+        quat = quaternion.slerp(s.quat, self.goal_quat, arc / jnp.sum(seg))
+        return pos, quat
+
+    def step(self, s: PathState, obs: SimObs, wrench):
+        pos, quat = self.pose(s, obs.time)
+        return s, impedance.impedance_ref(pos, quat, self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@
                        exec_state, ref = executor_fn(exec_state, plan, obs, wrench, t_plan, key)
                        tau = controller_fn(ref, obs.robot, tau_prev)   (default: impedance_torque)
                        event_state, events = task.events_step(event_state, obs, wrench)
-                       backend.step_control(worlds, tau, task.joint_torque(physics, obs))
+                       backend.step_control(worlds, tau, task.joint_torque(physics, obs, event_state))
 
 All user functions are pure and written for ONE world; the rollout vmaps them. A policy or executor
 given as a :class:`ParamFn` passes its parameters (network weights) as traced arguments, so
@@ -217,7 +217,7 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
         e_state, ref, *aux = executor(hp, carry.executor_state, plan, obs, wrench, t_plan, k_e)
         tau = ctrl(ref, obs.robot, carry.tau_prev, hp["impedance"])
         ev_state, events = task.events_step(carry.event_state, obs, wrench)
-        jt = task.joint_torque(phys, obs)
+        jt = task.joint_torque(phys, obs, ev_state)
         jt = jnp.zeros((njt,), tau.dtype) if jt is None else jt
         log = dict(time=obs.time, tcp_pos=obs.robot.tcp_pos, tcp_quat=obs.robot.tcp_quat, tcp_vel=obs.robot.tcp_vel,
                    ref=ref, wrench=wrench, tau=tau, contact_force=obs.contact_force, body_pos=obs.body_pos,

@@ -57,6 +57,8 @@ for _spec in (
              "toggle a miniature circuit breaker's bistable lever"),
     TaskSpec("lego", "gipd", "lego:Lego", "LegoExpert", "diagonal", "motion",
              "press a LEGO brick onto its studs"),
+    TaskSpec("shoe", "dq_cmp", "shoe:ShoeSole", "ShoeExpert", "strong_adhesion", "motion",
+             "peel a glued shoe sole off with the FR3 holding its tab"),
 ):
     TASKS.register(_spec)
 

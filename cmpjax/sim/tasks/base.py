@@ -76,9 +76,10 @@ class Task:
         """
         raise NotImplementedError
 
-    def joint_torque(self, physics: PhysicsParams, obs: SimObs) -> jnp.ndarray | None:
+    def joint_torque(self, physics: PhysicsParams, obs: SimObs, event_state: EventState) -> jnp.ndarray | None:
         """Optional extra torque on the tracked joints (njoint_tracked,) [Nm or N], applied each
-        control tick through ``qfrc_applied`` (e.g. a bistable lever's torque profile). ``None``
+        control tick through ``qfrc_applied`` (e.g. a bistable lever's torque profile, an adhesive
+        whose damage lives in ``event_state``, the state after this tick's ``events_step``). ``None``
         (default) applies nothing. Held constant over the tick's physics substeps."""
         return None
 
@@ -142,7 +143,7 @@ class FreeSpaceTask(Task):
     def observe(self, obs: SimObs) -> jnp.ndarray:
         return jnp.concatenate([obs.robot.q, obs.robot.qd, obs.robot.tcp_pos, obs.robot.tcp_quat])
 
-    def joint_torque(self, physics: PhysicsParams, obs: SimObs):
+    def joint_torque(self, physics: PhysicsParams, obs: SimObs, event_state):
         return physics.extra.get("joint_torque")
 
     def success(self, obs: SimObs, event_state) -> jnp.ndarray:

@@ -144,7 +144,7 @@ class MCB(Task):
         return PhysicsParams(qpos0=qpos, qvel0=jnp.zeros((n, m.nv), jnp.float32), model={"body_pos": body_pos})
 
     # ---- pure JAX, one world --------------------------------------------------------------------
-    def joint_torque(self, physics, obs: SimObs) -> jnp.ndarray:
+    def joint_torque(self, physics, obs: SimObs, event_state) -> jnp.ndarray:
         """(1,) bistable lever torque [Nm] on ``lever_hinge`` (applied via ``qfrc_applied``)."""
         return bistable_torque(obs.joint_pos[:1])
 

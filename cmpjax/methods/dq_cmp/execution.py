@@ -1,0 +1,112 @@
+"""DQ-CMP's closed loop (DQ-CMP Sec. IV-E): the DQ-DMP integrated online, its wrench primitive read
+at the same phase as feed-forward, and the screw-error Cartesian impedance (eqs. 7-11, 17-19).
+
+One world's executor state carries the DQ-DMP state (started at the world's own initial pose), the
+world's wrench-primitive weights ``(6, N)`` (GP-predicted for DQ-CMP, zeros for the DQ-DMP
+baseline) and its stiffness ``k_w``. Every control tick the reference is the DQ-DMP pose, the
+stiffness ``K_w = k_w I_6`` (N/m and Nm/rad), the desired twist the DQ-DMP's (or zero, eq. 18 as
+printed: :class:`Skill`) and the feed-forward ``-f_f(s)``: the wrench primitive encodes the *sensed* wrench, the environment's on
+the robot, so the robot must apply its opposite. A non-finite feed-forward is dropped (zero) and
+the impedance law holds a safe torque on any non-finite input.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cmpjax.control import impedance, screw_impedance
+from cmpjax.geometry import dual_quaternion as dq
+from cmpjax.geometry import quaternion
+from cmpjax.primitives import dq_dmp, wrench_primitive
+from cmpjax.sim import rollout
+
+
+@struct.dataclass
+class Skill:
+    """The learned motion shared by every world: DQ-DMP hyperparameters (static) and parameters.
+
+    ``feed_twist`` (static): damp the velocity error against the DQ-DMP's own twist, ``D_w (v_d - J qd)``.
+    Eq. 18 as printed damps ``J qd`` against zero (``feed_twist=False``): the damping then drags
+    against the primitive's own motion, a force the recorded wrench cannot contain, so at low
+    stiffness the execution lags the phase its feed-forward is indexed by (docs/results/dq_cmp_shoe.md)."""
+    config: dq_dmp.DQDMPConfig
+    params: dq_dmp.DQDMPParams
+    feed_twist: bool = struct.field(pytree_node=False, default=False)
+
+
+@struct.dataclass
+class ExecutorState:
+    """One world: ``dmp`` (DQDMPState), ``weights (6, N)`` feed-forward wrench primitive [N, Nm],
+    ``k_w ()`` stiffness, ``dt ()`` control period [s]."""
+    dmp: dq_dmp.DQDMPState
+    weights: jnp.ndarray
+    k_w: jnp.ndarray
+    dt: jnp.ndarray
+
+
+def init_states(skill: Skill, x0, weights, k_w, dt: float) -> ExecutorState:
+    """Batched executor states: start poses ``x0 (B, 8)``, weights ``(B, 6, N)``, stiffness ``k_w (B,)``."""
+    B = x0.shape[0]
+    return ExecutorState(dmp=dq_dmp.init(skill.config, skill.params, x0), weights=jnp.asarray(weights, jnp.float32),
+                         k_w=jnp.asarray(k_w, jnp.float32), dt=jnp.full((B,), dt, jnp.float32))
+
+
+def feed_forward(skill: Skill, weights, t) -> jnp.ndarray:
+    """(6,) wrench the robot applies at time ``t`` [s]: ``-f_f(s(t))`` (eqs. 11, 17)."""
+    f = wrench_primitive.evaluate(skill.config.rbf, weights, jnp.reshape(t, (1,)), skill.params.tau)[0]
+    return jnp.where(jnp.all(jnp.isfinite(f)), -f, 0.0)
+
+
+def executor_step(skill: Skill, es: ExecutorState, plan, obs, wrench, t_plan, key):
+    """Rollout executor (``sim.rollout.ParamFn(executor_step, skill)``): the DQ-DMP pose now, then
+    one control period of DQ-DMP integration. Logs the phase time ``aux["t_dmp"]``."""
+    pos, quat = dq.to_pose(es.dmp.x)
+    k = es.k_w * jnp.eye(3)
+    vel = None
+    if skill.feed_twist:   # body twist [v, omega] of the DMP -> world frame
+        vel = jnp.concatenate([quaternion.rotate(quat, es.dmp.twist[:3]), quaternion.rotate(quat, es.dmp.twist[3:])])
+    ref = impedance.impedance_ref(pos, quat, k, k, vel=vel, wrench_ff=feed_forward(skill, es.weights, es.dmp.t))
+    dmp_state, _ = dq_dmp.step(skill.config, skill.params, es.dmp, es.dt)
+    return es.replace(dmp=dmp_state), ref, {"t_dmp": es.dmp.t}
+
+
+def no_policy(ps, obs, key):
+    """DQ-CMP has no replanning: the primitive runs open loop in time, closed loop in force."""
+    return ps, ()
+
+
+@functools.lru_cache(maxsize=None)
+def controller(robot_info, control_dt: float, damping_ratio: float):
+    """Eq. 18 as the rollout's ``controller_fn``: Cartesian impedance on the screw error of eq. 19,
+    damping by ``damping_ratio`` on the task-space inertia, FR3-like torque-rate and torque limits,
+    null-space posture at ``robot_info.q_home`` (one function per setting, so rollouts share compiles)."""
+    ip = impedance.impedance_params(robot_info, control_dt=control_dt, damping_ratio=damping_ratio)
+
+    def ctrl(ref, state, tau_prev):
+        return impedance.impedance_torque(ip, state, ref, tau_prev, pose_error_fn=screw_impedance.screw_pose_error)
+    return ctrl, ip
+
+
+def run(backend, task, physics, skill: Skill, x0, weights, k_w, *, key, duration_s: float, log_every: int,
+        damping_ratio: float = 1.0, progress=None) -> rollout.RolloutResult:
+    """Closed-loop batch: world ``b`` runs the primitive from ``x0[b]`` at stiffness ``k_w[b]`` with
+    feed-forward weights ``weights[b]`` (zeros: DQ-DMP). Returns the rollout result."""
+    ctrl, ip = controller(task.robot_info, float(task.control_dt), float(damping_ratio))
+    B = x0.shape[0]
+    es0 = init_states(skill, x0, weights, k_w, task.control_dt)
+    return rollout.rollout(backend, task, physics, no_policy, rollout.ParamFn(executor_step, skill), key=key,
+                           impedance_params=ip, controller_fn=ctrl, policy_state0=jnp.zeros((B,)),
+                           executor_state0=es0, states_batched=True, duration_s=duration_s,
+                           log_every=log_every, progress=progress)
+
+
+@jax.jit
+def screw_rmse(tcp_pos, tcp_quat, ref_pos, ref_quat):
+    """RMSE over time of the screw pose error of eq. 19 between the executed TCP and the primitive:
+    ``(..., T, 3/4)`` -> ``(total (...), translation part [m] (...), rotation part [rad] (...))``."""
+    xi = dq.screw_error(dq.from_pose(tcp_pos, tcp_quat), dq.from_pose(ref_pos, ref_quat))
+    rms = lambda v: jnp.sqrt(jnp.mean(jnp.sum(v * v, -1), -1))
+    return rms(xi), rms(xi[..., :3]), rms(xi[..., 3:])

@@ -1,0 +1,287 @@
+"""The DQ-CMP experiment (DQ-CMP Fig. 1), as resumable stages of one run folder.
+
+    demo            scripted demonstration from the nominal grasp (kinesthetic stand-in), 30 Hz
+    dmp             DQ-DMP fitted to the filtered demonstration (eqs. 7-10; Fig. 4)
+    record          high-stiffness replays from ``record.train_poses`` start poses, each wrench
+                    encoded as a wrench primitive on the DMP phase (eq. 11; Fig. 5)
+    train_dq_cmp    GP on the start pose over the primitive weights (eqs. 12-16)
+    eval_<cond>     every method x ``eval.k_w`` x ``eval.poses`` held-out start poses as ONE batch
+                    (eqs. 17-19): success, screw-error RMSE (Fig. 6), peak force on the shoe
+    generalization  stiff replays at held-out poses: their measured wrench against the GP's
+                    prediction and against the demonstration pose's primitive (Figs. 9-10)
+
+The training and evaluation start poses are disjoint draws (named keys of ``seed``), and every
+method and stiffness meets the same evaluation poses (a paired comparison).
+"""
+from __future__ import annotations
+
+import os
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cmpjax.geometry import dual_quaternion as dq
+from cmpjax.harness import results as hresults
+from cmpjax.harness import stages as hstages
+from cmpjax.io.runs import atomic_savez, load_npz
+from cmpjax.methods import METHODS
+from cmpjax.methods.dq_cmp import execution as ex
+from cmpjax.methods.dq_cmp.config import DQCMPConfig
+from cmpjax.primitives import dq_dmp, wrench_primitive
+from cmpjax.sim import backends, experts, rollout
+from cmpjax.sim.reasons import REASON_NAMES
+from cmpjax.sim.tasks import TASKS, get_task
+
+SPEED_EPS = 1e-3      # m/s: the demonstration's motion ends when the TCP moves slower than this
+
+
+class Context:
+    """Static objects of one run: config, task, backends, the learned skill (loaded once)."""
+
+    def __init__(self, cfg: DQCMPConfig, run_dir: str, log: Callable[[str], None] = print):
+        if not isinstance(cfg, DQCMPConfig):
+            raise TypeError(f"Context needs a DQCMPConfig (cmpjax.harness.config.parse), got {type(cfg).__name__}")
+        self.cfg, self.run_dir, self.log = cfg, run_dir, log
+        self.spec = TASKS.get(cfg.task)
+        self.task = get_task(cfg.task)
+        self.data_dir = os.path.join(run_dir, "data")
+        os.makedirs(self.data_dir, exist_ok=True)
+        self.key = jax.random.PRNGKey(cfg.seed)
+        self.backend_kind = backends.resolve_kind(cfg.backend)
+        self.device = jax.devices()[0].device_kind
+        self.dmp_config = dq_dmp.DQDMPConfig(n_basis=cfg.dmp.n_basis, damping=cfg.dmp.damping,
+                                             filter_omega=cfg.dmp.filter_omega)
+        self.duration_s = cfg.episode_s or self.task.max_time_s
+        self._backends: dict = {}
+        self._skill = None
+
+    def path(self, name: str) -> str:
+        return os.path.join(self.data_dir, name)
+
+    def key_for(self, name: str) -> jax.Array:
+        return jax.random.fold_in(self.key, sum(ord(c) * 131 ** i for i, c in enumerate(name)) % (2 ** 31))
+
+    def backend(self, condition: str):
+        if condition not in self._backends:
+            kw = {"n_threads": self.cfg.n_threads, "parallel": self.cfg.parallel} if self.backend_kind == "mujoco" else {}
+            self._backends[condition] = backends.make_backend(self.backend_kind, self.task, condition, **kw)
+        return self._backends[condition]
+
+    @property
+    def skill(self) -> ex.Skill:
+        """The DQ-DMP of the ``dmp`` stage."""
+        if self._skill is None:
+            d = load_npz(self.path("dmp.npz"))
+            self._skill = ex.Skill(self.dmp_config, dq_dmp.DQDMPParams(
+                weights=jnp.asarray(d["weights"]), goal=jnp.asarray(d["goal"]), tau=jnp.asarray(d["tau"])),
+                feed_twist=self.cfg.eval.feed_twist)
+        return self._skill
+
+    def log_every(self, rate_hz: float) -> int:
+        """Control ticks per logged frame for about ``rate_hz`` (a divisor of the policy period)."""
+        ticks = int(round(self.task.policy_dt / self.task.control_dt))
+        want = max(1, int(round(1.0 / (rate_hz * self.task.control_dt))))
+        return max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= want)
+
+    def run(self, label: str, condition: str, pos, quat, k_w, weights, rate_hz: float) -> tuple:
+        """Closed loop of the skill from start poses ``pos (B, 3)``, ``quat (B, 4)``; returns
+        ``(RolloutResult, physics, log_dt)`` and logs the batch's wall time."""
+        t0 = time.time()
+        phys = self.task.physics_at(pos, quat, condition)
+        every = self.log_every(rate_hz)
+        B = len(pos)
+        steps = rollout.policy_steps(self.task, self.duration_s)
+        with hstages.Progress(steps, f"{label}: policy steps", self.log) as bar:
+            res = ex.run(self.backend(condition), self.task, phys, self.skill, dq.from_pose(jnp.asarray(pos), jnp.asarray(quat)),
+                         weights, k_w, key=self.key_for(label), duration_s=self.duration_s, log_every=every,
+                         damping_ratio=self.cfg.eval.damping_ratio, progress=lambda done, total: bar.update(1))
+        wall = time.time() - t0
+        self.log(f"  [{label}] {B} worlds x {self.duration_s:.1f} s ({condition}) in {wall:.0f} s "
+                 f"({B / wall:.2f} trials/s)")
+        return res, phys, every * self.task.control_dt, wall
+
+
+def outcomes(task, res, phys) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Per world: success (bool), outcome name, peak force on the shoe [N] (task docstring)."""
+    peak = np.asarray(task.peak_shoe_force(res.event_state, phys.extra["glue_k"]))
+    released = np.asarray(task.released(res.event_state)).all(-1)
+    failed, reason = np.asarray(res.failed), np.asarray(res.reason)
+    over = peak > task.shoe_force_limit
+    names = [REASON_NAMES[int(r)] if f else "shoe_overload" if o else "success" if ok else "not_detached"
+             for f, r, o, ok in zip(failed, reason, over, released)]
+    return np.array([n == "success" for n in names]), names, peak
+
+
+# ------------------------------------------------------------------------------------------------
+# Stages
+# ------------------------------------------------------------------------------------------------
+def stage_demo(ctx: Context) -> dict:
+    """The scripted demonstration from the nominal grasp, recorded at ``demo.rate_hz``."""
+    task = ctx.task
+    pos, quat = (a[None] for a in task.nominal_start())
+    phys = task.physics_at(pos, quat, "nominal")
+    res = experts.run(task, "nominal", phys, experts.get_expert(task), backend=ctx.backend("nominal"),
+                      duration_s=ctx.duration_s)
+    every = max(1, int(round(1.0 / (ctx.cfg.demo.rate_hz * task.control_dt))))
+    log = res.log
+    p, q, w = (np.asarray(a[0, ::every]) for a in (log.tcp_pos, log.tcp_quat, log.wrench))
+    dt = every * task.control_dt
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) / dt
+    end = int(np.nonzero(speed > SPEED_EPS)[0].max()) + 2 if (speed > SPEED_EPS).any() else len(p)
+    ok = bool(np.asarray(res.success)[0])
+    atomic_savez(ctx.path("demo.npz"), pos=p[:end], quat=q[:end], wrench=w[:end], dt=dt, success=ok)
+    if not ok:
+        ctx.log("  [demo] warning: the scripted demonstration did not detach the sole")
+    return {"samples": end, "rate_hz": 1.0 / dt, "duration_s": (end - 1) * dt, "success": ok}
+
+
+def stage_dmp(ctx: Context) -> dict:
+    """DQ-DMP from the demonstration (pre-filtered); its reproduction from the demonstrated start."""
+    d = load_npz(ctx.path("demo.npz"))
+    x = dq.from_pose(jnp.asarray(d["pos"]), jnp.asarray(d["quat"]))
+    dt = float(d["dt"])
+    params = dq_dmp.fit(ctx.dmp_config, x, dt)
+    filt = dq_dmp.filter_demo(ctx.dmp_config, x, dt)
+    rep = dq_dmp.rollout(ctx.dmp_config, params, x[0], x.shape[0] - 1, dt)
+    total, trans, rot = ex.screw_rmse(*dq.to_pose(rep), *dq.to_pose(filt))
+    atomic_savez(ctx.path("dmp.npz"), weights=np.asarray(params.weights), goal=np.asarray(params.goal),
+                 tau=np.asarray(params.tau), filtered=np.asarray(filt), reproduced=np.asarray(rep), dt=dt)
+    ctx._skill = None
+    return {"tau_s": float(params.tau), "reproduction_rmse_mm": 1e3 * float(trans),
+            "reproduction_rmse_deg": float(np.degrees(rot))}
+
+
+def fit_primitives(ctx: Context, res, log_dt: float) -> np.ndarray:
+    """Wrench-primitive weights ``(B, 6, N)`` of the sensed wrenches of a rollout (eq. 11)."""
+    w = jnp.asarray(res.log.wrench)
+    return np.asarray(wrench_primitive.fit(ctx.dmp_config.rbf, w, log_dt, tau=ctx.skill.params.tau))
+
+
+def stage_record(ctx: Context) -> dict:
+    """Stiff replays of the skill from the training start poses (pose 0: the demonstration's)."""
+    n = ctx.cfg.record.train_poses
+    pos, quat = ctx.task.start_poses(ctx.key_for("train_poses"), n)
+    pos[0], quat[0] = ctx.task.nominal_start()
+    N = ctx.dmp_config.n_basis
+    res, phys, log_dt, _ = ctx.run("record", "nominal", pos, quat, np.full(n, ctx.cfg.record.k_w),
+                                   np.zeros((n, 6, N)), ctx.cfg.record.rate_hz)
+    ok, names, peak = outcomes(ctx.task, res, phys)
+    weights = fit_primitives(ctx, res, log_dt)
+    atomic_savez(ctx.path("record.npz"), pos=pos, quat=quat, weights=weights, wrench=np.asarray(res.log.wrench),
+                 log_dt=log_dt, success=ok, peak=peak)
+    return {"poses": n, "success": int(ok.sum()), "outcomes": hresults.count(names),
+            "peak_force_n": float(peak.max())}
+
+
+def stage_eval(ctx: Context, condition: str, models: dict) -> dict:
+    """Every method x stiffness x held-out pose in one batch (``models[method]`` from its ``load``)."""
+    cfg = ctx.cfg
+    P, ks, methods = cfg.eval.poses, np.asarray(cfg.eval.k_w, float), list(cfg.eval.methods)
+    pos, quat = ctx.task.start_poses(ctx.key_for(f"eval_poses_{condition}"), P)
+    x0 = dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))
+    cells = [(m, k) for m in methods for k in ks]
+    W = np.concatenate([np.repeat(METHODS.get(m).load_impl().feed_forward(models[m], x0)[None], len(ks), 0).reshape(-1, 6, ctx.dmp_config.n_basis)
+                        for m in methods])
+    tile = lambda a: np.tile(a, (len(cells),) + (1,) * (a.ndim - 1))
+    k_w = np.repeat(np.array([k for _, k in cells]), P)
+    res, phys, log_dt, wall = ctx.run(f"eval_{condition}", condition, tile(pos), tile(quat), k_w, W, cfg.log_hz)
+    ok, names, peak = outcomes(ctx.task, res, phys)
+    lg = res.log
+    total, trans, rot = (np.asarray(a) for a in ex.screw_rmse(lg.tcp_pos, lg.tcp_quat, lg.ref.pos, lg.ref.quat))
+    atomic_savez(ctx.path(f"eval_{condition}.npz"), method=np.repeat([m for m, _ in cells], P), k_w=k_w,
+                 pose=np.tile(np.arange(P), len(cells)), start_pos=tile(pos), start_quat=tile(quat), success=ok,
+                 outcome=np.array(names), peak=peak, rmse=total, rmse_trans=trans, rmse_rot=rot,
+                 tcp_pos=np.asarray(lg.tcp_pos), tcp_quat=np.asarray(lg.tcp_quat), ref_pos=np.asarray(lg.ref.pos),
+                 ref_quat=np.asarray(lg.ref.quat), wrench=np.asarray(lg.wrench), ff=np.asarray(lg.ref.wrench_ff),
+                 log_dt=log_dt)
+    out: dict = {"trials_per_s": len(k_w) / wall, "cells": {}}
+    for i, (m, k) in enumerate(cells):
+        s = slice(i * P, (i + 1) * P)
+        cell = hresults.summary(ok[s], names[s])
+        cell.update(rmse=_mean_ci(total[s]), rmse_trans_mm=_mean_ci(1e3 * trans[s]),
+                    rmse_rot_deg=_mean_ci(np.degrees(rot[s])), peak_force_n=_mean_ci(peak[s]))
+        out["cells"].setdefault(f"k_w={k:g}", {})[m] = cell
+    return out
+
+
+def _mean_ci(v) -> dict:
+    """Mean and its 95% t-interval over trials (Student t for n - 1 degrees of freedom)."""
+    v = np.asarray(v, float)
+    n = v.size
+    if n < 2:
+        return {"mean": float(v.mean()) if n else float("nan"), "lo": float("nan"), "hi": float("nan"), "n": n}
+    from scipy import stats
+    h = float(stats.t.ppf(0.975, n - 1) * v.std(ddof=1) / np.sqrt(n))
+    return {"mean": float(v.mean()), "lo": float(v.mean() - h), "hi": float(v.mean() + h), "n": n}
+
+
+def wrench_rmse(a, b) -> np.ndarray:
+    """RMSE [N] of the force part between wrench profiles ``(..., T, 6)``."""
+    return np.sqrt(np.mean(np.sum((np.asarray(a)[..., :3] - np.asarray(b)[..., :3]) ** 2, -1), -1))
+
+
+def stage_generalization(ctx: Context, gp_model) -> dict:
+    """Held-out evaluation poses replayed stiffly: measured wrench vs the GP's predicted primitive,
+    vs the demonstration pose's primitive (no generalization), and vs the pose's own fitted primitive."""
+    from cmpjax.methods.dq_cmp.methods import DQCMP
+    n = ctx.cfg.eval.generalization_poses
+    cond = ctx.cfg.eval.conditions[0]
+    pos, quat = ctx.task.start_poses(ctx.key_for(f"eval_poses_{cond}"), ctx.cfg.eval.poses)
+    pos, quat = pos[:n], quat[:n]
+    N = ctx.dmp_config.n_basis
+    res, phys, log_dt, _ = ctx.run("generalization", cond, pos, quat, np.full(n, ctx.cfg.record.k_w),
+                                   np.zeros((n, 6, N)), ctx.cfg.record.rate_hz)
+    measured = np.asarray(res.log.wrench)
+    T = measured.shape[1]
+    t = np.arange(T) * log_dt
+    rbf, tau = ctx.dmp_config.rbf, ctx.skill.params.tau
+    profile = lambda w: np.asarray(wrench_primitive.evaluate(rbf, jnp.asarray(w), jnp.asarray(t), tau))
+    pred = profile(DQCMP.predict_weights(gp_model, dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))))
+    rec = load_npz(ctx.path("record.npz"))
+    nominal = profile(rec["weights"][0])[None]
+    own = profile(fit_primitives(ctx, res, log_dt))
+    atomic_savez(ctx.path("generalization.npz"), pos=pos, quat=quat, measured=measured, predicted=pred,
+                 nominal=np.broadcast_to(nominal, measured.shape), log_dt=log_dt)
+    return {"poses": n, "gp_rmse_n": _mean_ci(wrench_rmse(pred, measured)),
+            "nominal_primitive_rmse_n": _mean_ci(wrench_rmse(nominal, measured)),
+            "own_primitive_rmse_n": _mean_ci(wrench_rmse(own, measured)),
+            "measured_peak_n": _mean_ci(np.abs(measured[..., :3]).max(axis=(1, 2)))}
+
+
+# ------------------------------------------------------------------------------------------------
+# The run
+# ------------------------------------------------------------------------------------------------
+def stage_plan(cfg: DQCMPConfig) -> list[str]:
+    train = [f"train_{m}" for m in cfg.eval.methods]
+    gen = ["generalization"] if cfg.eval.generalization_poses and "dq_cmp" in cfg.eval.methods else []
+    return ["demo", "dmp", "record", *train, *(f"eval_{c}" for c in cfg.eval.conditions), *gen]
+
+
+def run_pipeline(cfg: DQCMPConfig, run_dir: str, stages: hstages.StageRunner, log: Callable[[str], None] = print) -> dict:
+    """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
+    from cmpjax.methods.dq_cmp.report import render_report
+    ctx = Context(cfg, run_dir, log)
+    log(f"[dq_cmp] task {cfg.task}: backend {ctx.backend_kind} on {ctx.device}; {cfg.eval.poses} poses x "
+        f"{len(cfg.eval.k_w)} stiffnesses x {len(cfg.eval.methods)} methods per condition")
+    step = stages.run
+    results: dict = {"demo": step("demo", lambda: stage_demo(ctx), ["data/demo.npz"]),
+                     "dmp": step("dmp", lambda: stage_dmp(ctx), ["data/dmp.npz"]),
+                     "record": step("record", lambda: stage_record(ctx), ["data/record.npz"]), "train": {}}
+    models = {}
+    for m in cfg.eval.methods:
+        impl = METHODS.get(m).load_impl()
+        out = f"data/model_{m}.npz"
+        results["train"][m] = step(f"train_{m}", lambda impl=impl, out=out: impl.train(ctx, os.path.join(run_dir, out)), [out])
+        models[m] = impl.load(os.path.join(run_dir, out))
+    results["eval"] = {c: step(f"eval_{c}", lambda c=c: stage_eval(ctx, c, models), [f"data/eval_{c}.npz"])
+                       for c in cfg.eval.conditions}
+    if "generalization" in stage_plan(cfg):
+        results["generalization"] = step("generalization", lambda: stage_generalization(ctx, models["dq_cmp"]),
+                                         ["data/generalization.npz"])
+    info = {"task": cfg.task, "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg.seed}
+    md = render_report(run_dir, cfg, info, results)
+    log(md)
+    return results
