@@ -86,3 +86,19 @@ def test_strong_adhesion_condition_is_stronger():
     assert k_s == pytest.approx(shoe.STRONG_FACTOR * k_n)
     with pytest.raises(ValueError, match="condition must be one of"):
         task.sample_physics(jax.random.PRNGKey(0), 1, "slippery")
+
+
+@pytest.mark.slow
+def test_mjx_matches_mujoco_through_the_first_release():
+    """The scene on both backends (1.2 s of the peel: the first segment lets go): same TCP path to a
+    few um and the same sensed wrench to 0.05 N, the adhesive's damage state alike."""
+    from cmpjax.sim import backends
+    task = get_task("shoe")
+    phys = task.physics_at(*(a[None] for a in task.nominal_start()))
+    out = {k: experts.run(task, "nominal", phys, experts.get_expert(task), backend=backends.make_backend(k, task),
+                          duration_s=1.2) for k in ("mujoco", "mjx")}
+    a, b = out["mujoco"], out["mjx"]
+    assert float(np.asarray(a.event_state[0])[0, 0]) > shoe.GLUE_DELTAF        # the heel segment is off
+    np.testing.assert_allclose(np.asarray(b.log.tcp_pos), np.asarray(a.log.tcp_pos), atol=5e-5)
+    np.testing.assert_allclose(np.asarray(b.log.wrench), np.asarray(a.log.wrench), atol=0.05)
+    np.testing.assert_allclose(np.asarray(b.event_state[0]), np.asarray(a.event_state[0]), atol=1e-4)
