@@ -1,7 +1,7 @@
 """``python -m cmpjax``: the registries, and replaying a trial of a finished run.
 
     python -m cmpjax list                                   # registered tasks and methods
-    python -m cmpjax replay RUN --method gipd --trial 3 [--condition challenging]
+    python -m cmpjax replay RUN --method gipd --trial 3 [--condition challenging] [--no-clip] [--viewer]
 """
 from __future__ import annotations
 
@@ -34,6 +34,8 @@ def main(argv: list[str]) -> int:
     rp.add_argument("--method", required=True, help="a method the run evaluated, e.g. gipd")
     rp.add_argument("--trial", type=int, required=True, help="trial index in that evaluation (from 0)")
     rp.add_argument("--condition", default="nominal", choices=("nominal", "challenging"))
+    rp.add_argument("--no-clip", action="store_true", help="skip the rendered clip (.gif)")
+    rp.add_argument("--viewer", action="store_true", help="play the trial in MuJoCo's viewer (needs a display)")
     args = ap.parse_args(argv)
     if args.command == "list":
         print(list_registries())
@@ -44,7 +46,7 @@ def main(argv: list[str]) -> int:
     from cmpjax.harness.cli import EXPECTED
     from cmpjax.methods.gipd.replay import replay
     try:
-        out = replay(args.run, args.method, args.trial, args.condition)
+        out = replay(args.run, args.method, args.trial, args.condition, clip=not args.no_clip, viewer=args.viewer)
     except EXPECTED as e:
         print(f"python -m cmpjax replay: error: {e}", file=sys.stderr)
         return 2

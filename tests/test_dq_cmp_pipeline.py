@@ -43,6 +43,17 @@ def test_outputs_and_fig6_claim(run_dir):
     assert m["record"]["success"] == 4 and m["demo"]["success"]
     md = (run_dir / "tables.md").read_text()
     assert "Fig. 6" in md and "Figs. 9-10" in md and "2/2 [" in md and "0/2 [" in md
+    from cmpjax.sim import render
+    clips = m["clips"]["nominal"]
+    if render.gl_unavailable() is None:
+        # DQ-DMP: success at 400 and failure at 50; DQ-CMP: success at 50 (it never failed)
+        names = sorted(c["clip"] for c in clips["clips"])
+        assert names == ["clips/nominal_dq_cmp_success_k50.gif", "clips/nominal_dq_dmp_not_detached_k50.gif",
+                         "clips/nominal_dq_dmp_success_k400.gif"]
+        assert all((run_dir / n).stat().st_size > 10_000 for n in names)
+        assert all(c["replayed_outcome"] == c["logged_outcome"] for c in clips["clips"])
+    else:
+        assert "skipped" in clips
 
 
 def test_learning_path_is_consistent(run_dir):
@@ -76,7 +87,7 @@ def test_resume_reuses_every_stage(run_dir, capsys):
     from cmpjax.harness import cli
     cli.main(experiment.experiment("shoe"), ["--out", str(run_dir.parents[1]), "--resume", str(run_dir)])
     out = capsys.readouterr().out
-    assert out.count("done earlier, reusing its outputs") == 7
+    assert out.count("done earlier, reusing its outputs") == 8
 
 
 def test_config_errors_are_named():

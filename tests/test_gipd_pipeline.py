@@ -20,7 +20,7 @@ TINY = ["demos.n=3", "eval.nominal_trials=2",
         "eval.challenging_trials=2", "train.steps=12", "train.warmup=2", "train.val_every=6",
         "train.ckpt_every=6", "train.batch_size=16", "timing.steps=10", "timing.stages=2",
         "policy.down_dims=[16,32]", "policy.obs_embed=16", "policy.horizon=8", "policy.ddim_steps=2",
-        "select.trials=2", "episode_s=2.4"]   # the scripted expert flips the box by ~2.2 s
+        "select.trials=2", "episode_s=2.4", "eval.clips=false"]   # the scripted expert flips the box by ~2.2 s
 # select.trials equals the evaluation's trials, so selection and evaluation share their compiled
 # rollouts (the batch size is part of the program): 18 s less for the module's run.
 # The module's run keeps the default mujoco worker processes; later runs use the thread pool
@@ -440,6 +440,28 @@ def test_boxflip_fr3_runs_through_the_pipeline(tmp_path):
     assert "heavy" in (d / "tables.md").read_text()
 
 
+def test_clips_render_the_logged_trials(run_dir):
+    """The clips stage renders, from the evaluation's logged states, the first success and the first
+    failure of a cell (one cell here; the module's run has the stage off to save suite time)."""
+    from cmpjax.harness import config as hconfig
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.config import GIPDConfig
+    from cmpjax.methods.gipd.episodes import Episodes
+    from cmpjax.sim import render
+    eps = Episodes.load(run_dir / "data" / "eval_dp_nominal.npz")
+    assert eps.qpos is not None and eps.qpos.shape[:2] == eps.tcp_pos.shape[:2]
+    ctx = pipeline.Context(hconfig.load_saved(GIPDConfig, str(run_dir / "config.yaml")), str(run_dir), lambda m: None)
+    out = pipeline.stage_clips(ctx, [("dp", "nominal")])
+    if render.gl_unavailable() is not None:
+        assert out == {"skipped": render.gl_unavailable()}
+        return
+    reasons = eps.failure_reasons()
+    assert [c["outcome"] for c in out["clips"]] == [reasons[c["trial"]] for c in out["clips"]]
+    assert len(out["clips"]) == len({bool(s) for s in eps.success})     # one per outcome that occurred
+    assert all((run_dir / c["clip"]).stat().st_size > 10_000 for c in out["clips"])
+    assert "### Clips" in pipeline.render_report.__globals__["_clips_markdown"](out)
+
+
 def test_replay_reproduces_a_logged_trial(run_dir):
     """``python -m cmpjax replay`` re-simulates DP's nominal trial 1 from the saved config and
     weights: the same TCP path as the logged evaluation, bit for bit, and a plot."""
@@ -448,6 +470,11 @@ def test_replay_reproduces_a_logged_trial(run_dir):
     from cmpjax.methods.gipd.replay import replay
     out = replay(str(run_dir), "dp", 1)
     assert out["matches_log"] and out["max_abs_diff_m"] == 0.0 and Path(out["png"]).is_file()
+    from cmpjax.sim import render
+    if render.gl_unavailable() is None:
+        assert Path(out["gif"]).is_file() and Path(out["gif"]).stat().st_size > 10_000     # the rendered clip
+    else:
+        assert out["gif"] is None and out["clip_skipped"]
     logged = Episodes.load(run_dir / "data" / "eval_dp_nominal.npz")
     assert out["success"] == bool(logged.success[1]) and out["reason"] == logged.failure_reasons()[1]
     np.testing.assert_array_equal(Episodes.load(out["npz"]).wrench[0], logged.wrench[1])

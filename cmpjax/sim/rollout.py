@@ -45,7 +45,8 @@ class RolloutLog:
     sensed base-frame wrench; tau (n) commanded torque; contact_force (npair); body_pos (nbt, 3);
     joint_pos (njt); policy_obs (obs_dim) ``task.observe(obs)``, the policy's view of the tick (so
     datasets can be cut from logs); events: Events; aux: the executor's diagnostics dict ({} if
-    none); failed (bool); reason (int32).
+    none); failed (bool); reason (int32); qpos (nq) the whole scene's generalized positions, only
+    with ``rollout(..., log_qpos=True)`` (else None), to render the trial.
     """
 
     time: jnp.ndarray
@@ -63,6 +64,7 @@ class RolloutLog:
     aux: dict
     failed: jnp.ndarray
     reason: jnp.ndarray
+    qpos: Any = None
 
 
 @struct.dataclass
@@ -134,7 +136,8 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
             key: jax.Array, impedance_params: ImpedanceParams, sensing_params: SensingParams | None = None,
             controller_fn: Callable | None = None, policy_state0: Pytree = (), executor_state0: Pytree = (),
             states_batched: bool = False, duration_s: float | None = None, log_every: int = 1,
-            scan: bool | None = None, progress: Callable[[int, int], None] | None = None) -> RolloutResult:
+            scan: bool | None = None, progress: Callable[[int, int], None] | None = None,
+            log_qpos: bool = False) -> RolloutResult:
     """Run a closed-loop batch of ``B = physics.qpos0.shape[0]`` worlds.
 
     Args:
@@ -159,6 +162,7 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
         Python loop over jitted ticks, which also works with ``mjx`` (short compiles, for tests).
       progress: ``(policy steps done, total)``, called after every policy step of the Python loop
         (a scanned rollout is one call: no progress inside it).
+      log_qpos: also log the scene's generalized positions (``RolloutLog.qpos``, for clips).
 
     Returns:
       RolloutResult.
@@ -183,8 +187,9 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
     if backend.is_jax if scan is None else scan:
         if not backend.is_jax:
             raise ValueError(f"scan=True needs a JAX backend, got {backend.name!r}")
-        return _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt)
-    return _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, progress)
+        return _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, log_qpos)
+    return _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, progress,
+                           log_qpos)
 
 
 _CACHE: dict = {}
@@ -265,7 +270,8 @@ def _stack_logs(logs, failed, reason):
     return RolloutLog(failed=failed, reason=reason, **stacked)
 
 
-def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, progress=None):
+def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, progress=None,
+                    log_qpos=False):
     tick_fn, policy = fns["tick_jit"], fns["policy_jit"]
     obs = backend.observe(worlds)
     carry = fns["init_carry"](obs, hp)
@@ -281,7 +287,7 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
             carry, tau, jt, log = tick_fn(carry, obs, plan, jnp.asarray(c * control_dt, jnp.float32), jnp.asarray(i),
                                           physics, hp_tick)
             if c % log_every == 0:
-                logs.append(log)
+                logs.append(dict(log, qpos=backend.qpos(worlds)) if log_qpos else log)
                 st = backend.status(worlds)
                 failed.append(st.failed)
                 reason.append(st.reason)
@@ -293,8 +299,8 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
                          backend.status(worlds))
 
 
-def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt):
-    run_key = (id(backend), n_policy, log_every)
+def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, log_qpos=False):
+    run_key = (id(backend), n_policy, log_every, log_qpos)
     hit = fns["runs"].get(run_key)
     if hit is not None and hit[0] is backend:
         return hit[1](worlds, physics, hp)
@@ -306,9 +312,12 @@ def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, 
         i = p * ticks + c
         carry, tau, jt, log = batch_tick(carry, obs, plan, (c * control_dt).astype(jnp.float32), i, physics, hp)
         st = backend.status(worlds)
+        qpos = backend.qpos(worlds) if log_it and log_qpos else None
         worlds = backend.step_control(worlds, tau, jt if jt.shape[-1] else None)
         obs = backend.observe(worlds)
         entry = dict(log, failed=st.failed, reason=st.reason) if log_it else None
+        if qpos is not None:
+            entry["qpos"] = qpos
         return (worlds, carry, obs), entry
 
     def group(state, g, p, plan, physics, hp):

@@ -54,6 +54,7 @@ class EvalConfig:
     damping_ratio: float = 1.0    # D_w from the task-space inertia (the paper does not give D_w)
     feed_twist: bool = True       # damp against the DMP's twist; False: eq. 18 as printed (against zero)
     plot: bool = True
+    clips: bool = True            # GIFs of one success and one failure per method and condition (needs OpenGL)
 
 
 @dataclass(frozen=True)

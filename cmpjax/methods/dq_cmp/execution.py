@@ -91,7 +91,7 @@ def controller(robot_info, control_dt: float, damping_ratio: float):
 
 
 def run(backend, task, physics, skill: Skill, x0, weights, k_w, *, key, duration_s: float, log_every: int,
-        damping_ratio: float = 1.0, progress=None) -> rollout.RolloutResult:
+        damping_ratio: float = 1.0, progress=None, log_qpos: bool = False) -> rollout.RolloutResult:
     """Closed-loop batch: world ``b`` runs the primitive from ``x0[b]`` at stiffness ``k_w[b]`` with
     feed-forward weights ``weights[b]`` (zeros: DQ-DMP). Returns the rollout result."""
     ctrl, ip = controller(task.robot_info, float(task.control_dt), float(damping_ratio))
@@ -100,7 +100,7 @@ def run(backend, task, physics, skill: Skill, x0, weights, k_w, *, key, duration
     return rollout.rollout(backend, task, physics, no_policy, rollout.ParamFn(executor_step, skill), key=key,
                            impedance_params=ip, controller_fn=ctrl, policy_state0=jnp.zeros((B,)),
                            executor_state0=es0, states_batched=True, duration_s=duration_s,
-                           log_every=log_every, progress=progress)
+                           log_every=log_every, progress=progress, log_qpos=log_qpos)
 
 
 @jax.jit

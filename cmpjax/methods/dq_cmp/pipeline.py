@@ -9,6 +9,8 @@
                     (eqs. 17-19): success, screw-error RMSE (Fig. 6), peak force on the shoe
     generalization  stiff replays at held-out poses: their measured wrench against the GP's
                     prediction and against the demonstration pose's primitive (Figs. 9-10)
+    clips_<cond>    per method one successful and one failed evaluation trial (each at the lowest
+                    stiffness where it occurs) re-simulated and rendered to ``clips/*.gif``
 
 The training and evaluation start poses are disjoint draws (named keys of ``seed``), and every
 method and stiffness meets the same evaluation poses (a paired comparison).
@@ -86,9 +88,9 @@ class Context:
         want = max(1, int(round(1.0 / (rate_hz * self.task.control_dt))))
         return max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= want)
 
-    def run(self, label: str, condition: str, pos, quat, k_w, weights, rate_hz: float) -> tuple:
+    def run(self, label: str, condition: str, pos, quat, k_w, weights, rate_hz: float, log_qpos: bool = False) -> tuple:
         """Closed loop of the skill from start poses ``pos (B, 3)``, ``quat (B, 4)``; returns
-        ``(RolloutResult, physics, log_dt)`` and logs the batch's wall time."""
+        ``(RolloutResult, physics, log_dt, wall_s)`` and logs the batch's wall time."""
         t0 = time.time()
         phys = self.task.physics_at(pos, quat, condition)
         every = self.log_every(rate_hz)
@@ -97,7 +99,8 @@ class Context:
         with hstages.Progress(steps, f"{label}: policy steps", self.log) as bar:
             res = ex.run(self.backend(condition), self.task, phys, self.skill, dq.from_pose(jnp.asarray(pos), jnp.asarray(quat)),
                          weights, k_w, key=self.key_for(label), duration_s=self.duration_s, log_every=every,
-                         damping_ratio=self.cfg.eval.damping_ratio, progress=lambda done, total: bar.update(1))
+                         damping_ratio=self.cfg.eval.damping_ratio, progress=lambda done, total: bar.update(1),
+                         log_qpos=log_qpos)
         wall = time.time() - t0
         self.log(f"  [{label}] {B} worlds x {self.duration_s:.1f} s ({condition}) in {wall:.0f} s "
                  f"({B / wall:.2f} trials/s)")
@@ -251,13 +254,55 @@ def stage_generalization(ctx: Context, gp_model) -> dict:
             "measured_peak_n": _mean_ci(np.abs(measured[..., :3]).max(axis=(1, 2)))}
 
 
+def pick_clips(method, k_w, success) -> list[int]:
+    """Trials of an evaluation batch worth watching: per method its first success and its first
+    failure, each at the lowest stiffness where that outcome occurs (``method``, ``k_w``,
+    ``success``: per-trial arrays)."""
+    picks = []
+    for m in dict.fromkeys(method.tolist()):
+        for outcome in (True, False):
+            idx = np.nonzero((method == m) & (success == outcome))[0]
+            if idx.size:
+                picks.append(int(idx[np.argmin(k_w[idx])]))   # the first of the lowest stiffness
+    return picks
+
+
+def stage_clips(ctx: Context, condition: str, models: dict) -> dict:
+    """Re-simulate the :func:`pick_clips` trials of ``eval_<condition>`` and render them to
+    ``clips/<condition>_<method>_<outcome>_k<k_w>.gif`` (skipped with one line without OpenGL)."""
+    from cmpjax.sim import render
+    reason = render.gl_unavailable()
+    if reason:
+        ctx.log(f"  [clips] skipped: {reason}")
+        return {"skipped": reason}
+    d = load_npz(ctx.path(f"eval_{condition}.npz"))
+    picks = pick_clips(d["method"], d["k_w"], d["success"])
+    pos, quat = d["start_pos"][picks], d["start_quat"][picks]
+    x0 = dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))
+    W = np.concatenate([METHODS.get(str(d["method"][i])).load_impl().feed_forward(models[str(d["method"][i])], x0[j:j + 1])
+                        for j, i in enumerate(picks)])
+    res, phys, log_dt, _ = ctx.run(f"clips_{condition}", condition, pos, quat, d["k_w"][picks], W, ctx.cfg.log_hz,
+                                   log_qpos=True)
+    ok, names, _ = outcomes(ctx.task, res, phys)
+    os.makedirs(os.path.join(ctx.run_dir, "clips"), exist_ok=True)
+    clips = []
+    for j, i in enumerate(picks):
+        rel = f"clips/{condition}_{d['method'][i]}_{names[j]}_k{d['k_w'][i]:g}.gif"
+        lg = res.log
+        render.write_clip(ctx.backend(condition).model, os.path.join(ctx.run_dir, rel), log_dt, lg.qpos[j], lg.tcp_pos[j],
+                          lg.ref.K_pos[j], lg.wrench[j, :, :3])
+        clips.append({"clip": rel, "trial": i, "logged_outcome": str(d["outcome"][i]), "replayed_outcome": names[j]})
+    return {"clips": clips}
+
+
 # ------------------------------------------------------------------------------------------------
 # The run
 # ------------------------------------------------------------------------------------------------
 def stage_plan(cfg: DQCMPConfig) -> list[str]:
     train = [f"train_{m}" for m in cfg.eval.methods]
     gen = ["generalization"] if cfg.eval.generalization_poses and "dq_cmp" in cfg.eval.methods else []
-    return ["demo", "dmp", "record", *train, *(f"eval_{c}" for c in cfg.eval.conditions), *gen]
+    clips = [f"clips_{c}" for c in cfg.eval.conditions] if cfg.eval.clips else []
+    return ["demo", "dmp", "record", *train, *(f"eval_{c}" for c in cfg.eval.conditions), *gen, *clips]
 
 
 def run_pipeline(cfg: DQCMPConfig, run_dir: str, stages: hstages.StageRunner, log: Callable[[str], None] = print) -> dict:
@@ -281,6 +326,8 @@ def run_pipeline(cfg: DQCMPConfig, run_dir: str, stages: hstages.StageRunner, lo
     if "generalization" in stage_plan(cfg):
         results["generalization"] = step("generalization", lambda: stage_generalization(ctx, models["dq_cmp"]),
                                          ["data/generalization.npz"])
+    if cfg.eval.clips:
+        results["clips"] = {c: step(f"clips_{c}", lambda c=c: stage_clips(ctx, c, models)) for c in cfg.eval.conditions}
     info = {"task": cfg.task, "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg.seed}
     md = render_report(run_dir, cfg, info, results)
     log(md)

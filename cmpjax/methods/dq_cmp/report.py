@@ -1,7 +1,7 @@
 """The DQ-CMP experiment's report: Fig. 6 as a table and a figure, the generalization study
-(Figs. 9-10), the learned primitives (Figs. 4-5), written into the run folder: ``tables.md``,
-``metrics.json``, ``fig6_rmse_success.png``, ``fig_success.png``, ``fig5_wrench_primitive.png``,
-``fig9_10_generalization.png``.
+(Figs. 9-10), the learned primitives (Figs. 4-5) and the clips, written into the run folder:
+``tables.md``, ``metrics.json``, ``fig6_rmse_success_<condition>.png``, ``fig_success_<condition>.png``,
+``fig5_wrench_primitive.png``, ``fig9_10_generalization.png`` (clips: ``clips/*.gif``).
 """
 from __future__ import annotations
 
@@ -71,6 +71,13 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
                      f"Force RMSE [N] against the wrench measured in a stiff replay at each held-out pose "
                      f"(peak {_ci(gen['measured_peak_n'], fmt='{:.1f}')} N):\n\n"
                      f"{tables.markdown_table(['Predictor', 'RMSE [N], 95% t-interval'], rows)}\n")
+    clips = [c for per in (results.get("clips") or {}).values() for c in per.get("clips", [])]
+    skipped = {r["skipped"] for r in (results.get("clips") or {}).values() if "skipped" in r}
+    if clips or skipped:
+        rows = [[f"`{c['clip']}`", c["logged_outcome"], c["replayed_outcome"]] for c in clips]
+        parts.append("### Clips (re-simulated evaluation trials; blue: commanded stiffness, red: sensed force)\n\n"
+                     + (tables.markdown_table(["Clip", "Logged outcome", "Re-simulated outcome"], rows) if clips else "")
+                     + "".join(f"\nClips skipped: {s}\n" for s in skipped))
     md = "\n".join(parts)
     atomic_write_text(os.path.join(run_dir, "tables.md"), md)
     atomic_write_json(os.path.join(run_dir, "metrics.json"), {**info, **results})

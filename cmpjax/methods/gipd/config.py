@@ -112,6 +112,7 @@ class EvalConfig:
     nominal_trials: int = 20
     challenging_trials: int = 10
     plot: bool = True
+    clips: bool = True            # GIFs of one success and one failure per method and condition (needs OpenGL)
 
 
 @dataclass(frozen=True)

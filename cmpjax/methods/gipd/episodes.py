@@ -31,7 +31,8 @@ class Episodes:
       progress (E, T) task progress in [0, 1]; success (E,); failed (E,) world failure (NaN/diverged);
       reason (E,) int world-failure code (``cmpjax.sim.types``); gate/rho/A/Z (E, T) executor
       diagnostics (zeros if the executor logs none); log_dt s between entries; stride log entries per
-      policy step.
+      policy step; qpos (E, T, nq) the scene's positions, only from a rollout run with ``log_qpos``
+      (for clips; None otherwise).
     """
 
     tcp_pos: np.ndarray
@@ -53,6 +54,7 @@ class Episodes:
     Z: np.ndarray
     log_dt: float
     stride: int
+    qpos: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -87,7 +89,8 @@ class Episodes:
 
     def save(self, path: str | os.PathLike) -> None:
         buf = io.BytesIO()
-        np.savez_compressed(buf, **{f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)})
+        np.savez_compressed(buf, **{f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
+                                    if getattr(self, f.name) is not None})
         atomic_write_bytes(path, buf.getvalue())
 
     @classmethod
@@ -117,4 +120,5 @@ def from_rollout(result, log_dt: float, stride: int) -> Episodes:
                     wrench=a(lg.wrench), obs=a(lg.policy_obs), events=events, progress=a(ev.progress),
                     success=a(result.success).astype(bool), failed=a(result.failed).astype(bool),
                     reason=a(result.reason).astype(np.int32), gate=get("gate"), rho=get("rho"),
-                    A=get("A"), Z=get("Z"), log_dt=float(log_dt), stride=int(stride))
+                    A=get("A"), Z=get("Z"), log_dt=float(log_dt), stride=int(stride),
+                    qpos=None if lg.qpos is None else a(lg.qpos))

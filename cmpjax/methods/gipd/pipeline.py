@@ -132,9 +132,9 @@ class Context:
         return load_timing(self.path("timing_models.npz"), int(self.demos.obs.shape[-1]), self.cfg.policy.obs_history)
 
     def run(self, condition, physics, policy_fn, policy_state0, executor_fn=None, executor_state0=None,
-            label="rollout", key_name: str | None = None) -> Episodes:
+            label="rollout", key_name: str | None = None, log_qpos: bool = False) -> Episodes:
         """One batched closed-loop rollout -> :class:`Episodes` (log at 50 Hz). Its key (policy and
-        sensor noise) is ``key_for(key_name or label)``."""
+        sensor noise) is ``key_for(key_name or label)``; ``log_qpos`` keeps the scene's positions (clips)."""
         B = int(physics.qpos0.shape[0])
         t0 = time.time()
         es0 = batched(self.exec_init(), B) if executor_state0 is None else executor_state0
@@ -145,7 +145,7 @@ class Context:
                                   executor_fn or self.executor_fn, key=self.key_for(key_name or label),
                                   impedance_params=self.imp, policy_state0=policy_state0, executor_state0=es0,
                                   states_batched=True, log_every=LOG_EVERY, duration_s=self.cfg.episode_s,
-                                  progress=lambda done, total: bar.update(1))
+                                  progress=lambda done, total: bar.update(1), log_qpos=log_qpos)
         eps = from_rollout(res, LOG_EVERY * self.task.control_dt, self.ticks // LOG_EVERY)
         self.log(f"  [{label}] {B} worlds x {eps.tcp_pos.shape[1] * eps.log_dt:.1f} s ({condition}) in "
                  f"{time.time() - t0:.0f} s: {int(eps.success.sum())}/{B} successful")
@@ -435,19 +435,46 @@ def train_and_select(ctx: Context, method: str, step: Callable[..., dict]) -> tu
     return train0, {**sel[chosen], "restarts": sel, "selected_restart": chosen}
 
 
-def evaluate(ctx: Context, method: str, condition: str, n: int, model=None) -> Episodes:
+def evaluate(ctx: Context, method: str, condition: str, n: int, model=None, log_qpos: bool = False) -> Episodes:
     """The evaluation rollout of Tables III-IV: the first ``n`` worlds of ``condition``'s evaluation
     key with ``method`` (``model`` defaults to the saved policy; see :func:`load_method`)."""
     physics = ctx.task.sample_physics(ctx.key_for(f"eval-{condition}"), n, condition)
     fn, ps0, exec_fn, es0 = method_policy(ctx, method, n, model)
-    return ctx.run(condition, physics, fn, ps0, exec_fn, es0, label=f"eval {method} {condition}")
+    return ctx.run(condition, physics, fn, ps0, exec_fn, es0, label=f"eval {method} {condition}", log_qpos=log_qpos)
 
 
 def stage_eval(ctx: Context, method: str, condition: str, n: int) -> dict:
-    """``n`` fresh worlds of ``condition`` with a fixed, trained method."""
-    eps = evaluate(ctx, method, condition, n)
+    """``n`` fresh worlds of ``condition`` with a fixed, trained method (scene positions logged, for clips)."""
+    eps = evaluate(ctx, method, condition, n, log_qpos=True)
     eps.save(ctx.path(f"eval_{method}_{condition}.npz"))
     return hresults.summary(eps.success, eps.failure_reasons())
+
+
+def stage_clips(ctx: Context, cells) -> dict:
+    """GIFs ``clips/<method>_<condition>_<outcome>_<trial>.gif`` of the first successful and the first
+    failed trial of each ``(method, condition)`` evaluation, rendered from its logged states (skipped
+    with one line without OpenGL)."""
+    from cmpjax.sim import render
+    reason = render.gl_unavailable()
+    if reason:
+        ctx.log(f"  [clips] skipped: {reason}")
+        return {"skipped": reason}
+    os.makedirs(os.path.join(ctx.run_dir, "clips"), exist_ok=True)
+    clips = []
+    for m, c in cells:
+        eps = Episodes.load(ctx.path(f"eval_{m}_{c}.npz"))
+        if eps.qpos is None:
+            continue
+        reasons = eps.failure_reasons()
+        for want in (True, False):
+            hit = np.nonzero(eps.success == want)[0]
+            if hit.size:
+                i = int(hit[0])
+                rel = f"clips/{m}_{c}_{reasons[i]}_{i}.gif"
+                render.write_clip(ctx.backend(c).model, os.path.join(ctx.run_dir, rel), eps.log_dt, eps.qpos[i],
+                                  eps.tcp_pos[i], eps.ref_K[i], eps.wrench[i, :, :3])
+                clips.append({"clip": rel, "method": m, "condition": c, "trial": i, "outcome": reasons[i]})
+    return {"clips": clips}
 
 
 def write_report(ctx: Context, results: dict) -> str:
@@ -485,7 +512,7 @@ def stage_plan(cfg: GIPDConfig) -> list[str]:
     """The names of the stages a run of ``cfg`` asks for, in order (restarts come on top)."""
     methods = list(cfg.eval.methods)
     return [*DATA_STAGES, *(s for m in methods for s in (f"train_{m}", f"select_{m}")),
-            *(f"eval_{m}_{c}" for c in ("nominal", "challenging") for m in methods)]
+            *(f"eval_{m}_{c}" for c in ("nominal", "challenging") for m in methods), *(["clips"] if cfg.eval.clips else [])]
 
 
 def run_pipeline(cfg: GIPDConfig, run_dir: str, stages: hstages.StageRunner, log: Callable[[str], None] = print) -> dict:
@@ -509,6 +536,9 @@ def run_pipeline(cfg: GIPDConfig, run_dir: str, stages: hstages.StageRunner, log
         for m in methods:
             results["eval"][cond][m] = step(f"eval_{m}_{cond}", lambda m=m, c=c, n=n: stage_eval(ctx, m, c, n),
                                             [f"data/eval_{m}_{c}.npz"])
+    if cfg.eval.clips:
+        cells = [(m, c) for c in ("nominal", ctx.challenging) for m in methods]
+        results["clips"] = step("clips", lambda: stage_clips(ctx, cells))
     md = write_report(ctx, results)
     log(md)
     return results

@@ -2,7 +2,8 @@
 
 Written by the shared results writer (:mod:`cmpjax.harness.results`) into the run folder:
 ``tables.md``, ``metrics.json``, ``fig_success.png`` (success with 95% intervals and the stacked
-trial outcomes per method and condition) and ``fig4_gipd_rollout.png`` (GIPD Fig. 4).
+trial outcomes per method and condition), ``fig4_gipd_rollout.png`` (GIPD Fig. 4) and the list of
+the clips stage's GIFs (``clips/*.gif``).
 """
 from __future__ import annotations
 
@@ -13,6 +14,17 @@ from cmpjax.eval import tables
 from cmpjax.harness import results as hresults
 from cmpjax.io.runs import atomic_write_json, atomic_write_text
 from cmpjax.methods import METHODS
+
+
+def _clips_markdown(clips: dict | None) -> str:
+    """The clips stage's GIFs (or why it was skipped) as a Markdown section ('' without one)."""
+    if not clips:
+        return ""
+    if "skipped" in clips:
+        return f"### Clips\n\nSkipped: {clips['skipped']}\n"
+    rows = [[f"`{c['clip']}`", c["method"], c["condition"], str(c["trial"]), c["outcome"]] for c in clips["clips"]]
+    return ("### Clips (rendered from the logged states; blue: commanded stiffness, red: sensed force)\n\n"
+            + tables.markdown_table(["Clip", "Method", "Condition", "Trial", "Outcome"], rows) + "\n")
 
 
 def render_report(run_dir: str, cfg, info: dict, results: dict, gipd_log: str | None) -> str:
@@ -50,6 +62,7 @@ def render_report(run_dir: str, cfg, info: dict, results: dict, gipd_log: str | 
                                   {task: ev["challenging"]}, caption, names),
         f"### Per-trial outcomes\n\n{hresults.reasons_markdown(ev, names)}\n",
         f"### Checkpoint selection (nominal validation worlds, not the evaluation worlds)\n\n{picked}\n",
+        _clips_markdown(results.get("clips")),
         f"### Curriculum\n\n```json\n{json.dumps(results['curriculum'], indent=1)}\n```\n",
     ])
     atomic_write_text(os.path.join(run_dir, "tables.md"), md)

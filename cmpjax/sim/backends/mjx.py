@@ -287,5 +287,9 @@ class MjxBackend:
     def status(self, worlds: JaxWorlds) -> WorldStatus:
         return WorldStatus(failed=worlds.failed, reason=worlds.reason)
 
+    def qpos(self, worlds: JaxWorlds) -> jnp.ndarray:
+        """(B, nq) generalized positions of the whole scene (to render the worlds)."""
+        return worlds.data.qpos
+
     def close(self):
         pass

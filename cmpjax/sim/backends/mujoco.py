@@ -197,6 +197,10 @@ class MujocoBackend:
         """Copies: JAX may read a host array after this returns, and the next step overwrites it."""
         return WorldStatus(failed=jnp.asarray(np.array(worlds.failed)), reason=jnp.asarray(np.array(worlds.reason)))
 
+    def qpos(self, worlds: CPUWorlds) -> jnp.ndarray:
+        """(B, nq) generalized positions of the whole scene (to render the worlds); a copy."""
+        return jnp.asarray(np.array(worlds.raw["qpos"]))
+
     def close(self):
         if self._pool is not None:
             self._pool.shutdown()

@@ -34,5 +34,8 @@ class Backend(Protocol):
     def status(self, worlds: Worlds) -> WorldStatus:
         """Per-world health (diverged / NaN worlds are isolated, not fatal)."""
 
+    def qpos(self, worlds: Worlds):
+        """(B, nq) generalized positions of the whole scene (what a renderer needs)."""
+
     def close(self) -> None:
         """Release worker threads or processes (no-op where there are none)."""

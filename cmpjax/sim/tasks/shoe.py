@@ -139,10 +139,11 @@ class ShoeSole(Task):
         _condition(condition)
         spec = new_spec(self.control_dt / self.physics_substeps)
         w = spec.worldbody
-        w.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.5, 1.5, 0.05])
+        w.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.5, 1.5, 0.05], rgba=[0.55, 0.55, 0.6, 1])
+        w.add_light(pos=[0.4, -0.6, 1.5], dir=[0.0, 0.4, -1.0], diffuse=[0.7, 0.7, 0.7])
         shoe_len = N_GLUED * SEG_L + 0.02
         w.add_geom(name="shoe", type=mujoco.mjtGeom.mjGEOM_BOX, size=[shoe_len / 2, 0.06, SHOE_TOP / 2],
-                   pos=[HEEL_X + shoe_len / 2, 0.0, SHOE_TOP / 2], rgba=[0.35, 0.25, 0.2, 1])
+                   pos=[HEEL_X + shoe_len / 2, 0.0, SHOE_TOP / 2], rgba=[0.3, 0.2, 0.15, 1])
         robots.add_fr3(spec, tool="flat", tip_length=GRIP_TIP, tip_radius=GRIP_HALF)
         z = SHOE_TOP + SEG_T / 2
         for i in range(N_GLUED + 1):
@@ -159,7 +160,7 @@ class ShoeSole(Task):
                     j.limited = True
             L = segment_length(i)
             g = b.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[L / 2, SEG_W / 2, SEG_T / 2], mass=SEG_MASS,
-                           rgba=[0.15, 0.15, 0.15, 1] if i else [0.7, 0.2, 0.2, 1])
+                           rgba=[0.85, 0.7, 0.45, 1] if i else [0.7, 0.2, 0.2, 1])
             g.contype = g.conaffinity = 0
         for i in range(N_GLUED):     # sole{i}'s toe edge pinned to sole{i+1}'s heel edge
             e = spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, objtype=mujoco.mjtObj.mjOBJ_BODY,
