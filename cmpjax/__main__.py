@@ -2,6 +2,7 @@
 
     python -m cmpjax list                                   # registered tasks and methods
     python -m cmpjax replay RUN --method gipd --trial 3 [--condition challenging] [--no-clip] [--viewer]
+    python -m cmpjax replay RUN --method dq_cmp --trial 0     # a DQ-CMP run: the method's N-th world
 """
 from __future__ import annotations
 
@@ -25,6 +26,23 @@ def list_registries() -> str:
     return "\n".join(lines)
 
 
+def _replay_for(run_dir: str):
+    """The ``replay`` function of the experiment that wrote ``run_dir`` (from its task's paper)."""
+    import importlib.util
+
+    import yaml
+
+    from cmpjax.harness.config import ConfigError
+    from cmpjax.sim.tasks import TASKS
+    with open(os.path.join(run_dir, "config.yaml")) as f:
+        task = (yaml.safe_load(f) or {}).get("task")
+    paper = TASKS.get(str(task)).paper
+    module = f"cmpjax.methods.{paper}.replay"
+    if importlib.util.find_spec(module) is None:
+        raise ConfigError(f"the {paper} experiment has no replay")
+    return importlib.import_module(module).replay
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m cmpjax", description="cmpjax registries and trial replay")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -44,8 +62,8 @@ def main(argv: list[str]) -> int:
         print(f"python -m cmpjax replay: error: {args.run!r} is not a run folder (no config.yaml)", file=sys.stderr)
         return 2
     from cmpjax.harness.cli import EXPECTED
-    from cmpjax.methods.gipd.replay import replay
     try:
+        replay = _replay_for(args.run)
         out = replay(args.run, args.method, args.trial, args.condition, clip=not args.no_clip, viewer=args.viewer)
     except EXPECTED as e:
         print(f"python -m cmpjax replay: error: {e}", file=sys.stderr)

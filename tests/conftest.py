@@ -56,9 +56,32 @@ def rng():
     return np.random.default_rng(0)
 
 
+@pytest.fixture
+def run_tour():
+    """``run_tour(name, run_dir) -> text``: execute ``notebooks/<name>.ipynb`` against a run folder
+    (``CMPJAX_RUN``, 2 trials) from ``notebooks/`` and return its code cells' text output."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+
+    def run(name, run_dir):
+        nb = nbformat.read(root / "notebooks" / f"{name}.ipynb", as_version=4)
+        os.environ["CMPJAX_RUN"], os.environ["CMPJAX_TOUR_TRIALS"] = str(run_dir), "2"
+        try:
+            nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                                    resources={"metadata": {"path": str(root / "notebooks")}}).execute()
+        finally:
+            os.environ.pop("CMPJAX_RUN")
+            os.environ.pop("CMPJAX_TOUR_TRIALS")
+        return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    return run
+
+
 # Files with the longest runs (module fixtures that train or simulate), scheduled first so the two
 # pytest-xdist workers (--dist loadfile) are not left with one long file at the end.
-_LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_sweep.py", "test_gipd_policy.py", "test_sim_backends.py",
+_LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_sweep.py", "test_gipd_policy.py",
+                     "test_sim_backends.py", "test_tasks_shoe.py",
                      "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
 
 

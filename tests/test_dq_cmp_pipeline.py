@@ -18,8 +18,11 @@ from cmpjax.io.runs import load_npz
 from cmpjax.methods.dq_cmp import experiment
 from cmpjax.methods.dq_cmp.config import DQCMPConfig
 
-TINY = ["eval.poses=2", "eval.k_w=[50,400]", "eval.conditions=[nominal]", "eval.generalization_poses=2", "record.train_poses=4",
-        "gp.steps=40", "parallel=thread"]
+# Batches of 4 worlds (training replays, generalization replays, the notebook's 2 x 2 trials) share
+# one compiled program; the evaluation is 2 methods x 2 stiffnesses x 4 poses. The clips stage is
+# off (its rendering is tested through the replay below and in test_render.py).
+TINY = ["eval.poses=4", "eval.k_w=[50,400]", "eval.conditions=[nominal]", "eval.generalization_poses=4",
+        "record.train_poses=4", "gp.steps=40", "parallel=thread", "eval.clips=false"]
 
 
 @pytest.fixture(scope="module")
@@ -37,23 +40,12 @@ def test_outputs_and_fig6_claim(run_dir):
     cells = m["eval"]["nominal"]["cells"]
     assert set(cells) == {"k_w=50", "k_w=400"}
     assert cells["k_w=50"]["dq_dmp"]["success"] == 0                      # trajectory only, compliant: fails
-    assert cells["k_w=50"]["dq_cmp"]["success"] == 2                      # with the learned wrench: succeeds
-    assert cells["k_w=400"]["dq_dmp"]["success"] == 2
+    assert cells["k_w=50"]["dq_cmp"]["success"] == 4                      # with the learned wrench: succeeds
+    assert cells["k_w=400"]["dq_dmp"]["success"] == 4
     assert cells["k_w=50"]["dq_cmp"]["rmse"]["mean"] < 0.5 * cells["k_w=50"]["dq_dmp"]["rmse"]["mean"]
     assert m["record"]["success"] == 4 and m["demo"]["success"]
     md = (run_dir / "tables.md").read_text()
-    assert "Fig. 6" in md and "Figs. 9-10" in md and "2/2 [" in md and "0/2 [" in md
-    from cmpjax.sim import render
-    clips = m["clips"]["nominal"]
-    if render.gl_unavailable() is None:
-        # DQ-DMP: success at 400 and failure at 50; DQ-CMP: success at 50 (it never failed)
-        names = sorted(c["clip"] for c in clips["clips"])
-        assert names == ["clips/nominal_dq_cmp_success_k50.gif", "clips/nominal_dq_dmp_not_detached_k50.gif",
-                         "clips/nominal_dq_dmp_success_k400.gif"]
-        assert all((run_dir / n).stat().st_size > 10_000 for n in names)
-        assert all(c["replayed_outcome"] == c["logged_outcome"] for c in clips["clips"])
-    else:
-        assert "skipped" in clips
+    assert "Fig. 6" in md and "Figs. 9-10" in md and "4/4 [" in md and "0/4 [" in md
 
 
 def test_learning_path_is_consistent(run_dir):
@@ -87,7 +79,7 @@ def test_resume_reuses_every_stage(run_dir, capsys):
     from cmpjax.harness import cli
     cli.main(experiment.experiment("shoe"), ["--out", str(run_dir.parents[1]), "--resume", str(run_dir)])
     out = capsys.readouterr().out
-    assert out.count("done earlier, reusing its outputs") == 8
+    assert out.count("done earlier, reusing its outputs") == 7
 
 
 def test_config_errors_are_named():
@@ -99,24 +91,24 @@ def test_config_errors_are_named():
         hconfig.parse(DQCMPConfig, presets.path("dq_cmp", "default"), ["eval.k_w=[50,-1]"])
     with pytest.raises(hconfig.ConfigError, match="not a condition"):
         hconfig.parse(DQCMPConfig, presets.path("dq_cmp", "default"), ["eval.conditions=[icy]"])
-    with pytest.raises(ValueError, match="belongs to the dq_cmp experiment"):
+    with pytest.raises(ValueError, match="belongs to the dq_cmp experiment, not the gipd one"):
         __import__("cmpjax.methods.gipd.experiment", fromlist=["experiment"]).experiment("shoe")
 
 
-def test_tour_notebook_runs(run_dir):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    import os
-    root = Path(__file__).resolve().parents[1]
-    nb = nbformat.read(root / "notebooks" / "dq_cmp_tour.ipynb", as_version=4)
-    os.environ["CMPJAX_RUN"] = str(run_dir)
-    os.environ["CMPJAX_TOUR_TRIALS"] = "2"
-    try:
-        nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                resources={"metadata": {"path": str(root / "notebooks")}}).execute()
-    finally:
-        os.environ.pop("CMPJAX_RUN")
-        os.environ.pop("CMPJAX_TOUR_TRIALS")
-    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+def test_tour_notebook_runs(run_dir, run_tour):
+    text = run_tour("dq_cmp_tour", run_dir)
     assert "unit dual quaternions: True" in text
     assert "DQ-CMP at k_w = 50: success:" in text
+
+
+def test_replay_reproduces_a_logged_trial(run_dir):
+    """``python -m cmpjax replay`` on a DQ-CMP run: DQ-DMP's trial 0 (k_w = 50, a failure) re-simulated
+    alone gives the logged TCP path and outcome, a plot and (with OpenGL) a clip."""
+    from cmpjax.__main__ import main
+    from cmpjax.methods.dq_cmp.replay import replay
+    from cmpjax.sim import render
+    out = replay(str(run_dir), "dq_dmp", 0, clip=render.gl_unavailable() is None)
+    assert out["k_w"] == 50.0 and out["reason"] == out["logged_reason"] == "not_detached"
+    assert out["matches_log"] and out["max_abs_diff_m"] < 1e-4 and Path(out["png"]).is_file()
+    assert out["gif"] is None or Path(out["gif"]).stat().st_size > 10_000
+    assert main(["replay", str(run_dir), "--method", "dq_dmp", "--trial", "8", "--no-clip"]) == 2   # 2 x 4 trials

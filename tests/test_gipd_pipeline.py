@@ -205,18 +205,8 @@ def test_bad_input_is_named(tmp_path):
         experiment.main("boxflip", ["--out", str(tmp_path), "policy.anchor=tcp"])
 
 
-def test_tour_notebook_runs(run_dir):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    nb = nbformat.read(ROOT / "notebooks" / "gipd_tour.ipynb", as_version=4)
-    os.environ["CMPJAX_RUN"] = str(run_dir)
-    os.environ["CMPJAX_TOUR_TRIALS"] = "2"
-    try:
-        nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT / "notebooks")}}).execute()
-    finally:
-        os.environ.pop("CMPJAX_RUN")
-        os.environ.pop("CMPJAX_TOUR_TRIALS")
-    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+def test_tour_notebook_runs(run_dir, run_tour):
+    text = run_tour("gipd_tour", run_dir)
     assert "unit q: True | SPD K: True | unit n: True" in text
     assert "success:" in text
 

@@ -57,6 +57,28 @@ class Experiment:
     check_reuse: str | None = None
 
 
+def task_experiment(paper: str, task: str, *, schema: str, pipeline: str, description: str,
+                    reuse: bool = False) -> Experiment:
+    """``paper``'s experiment on registered task ``task``: run folder and command ``<paper>_<task>``,
+    presets ``cmpjax/configs/<paper>``, ``task=<task>`` fixed, ``run_pipeline``/``stage_plan`` (and
+    with ``reuse`` ``reuse_data_stages``/``check_data_reusable``) of module ``pipeline``;
+    ``description`` may name ``{task}`` and ``{what}`` (the task's one-line description).
+
+    Raises:
+      ValueError: ``task`` is another paper's (naming ``paper``'s tasks).
+    """
+    from cmpjax.sim.tasks import TASKS
+    spec = TASKS.get(task)
+    if spec.paper != paper:
+        raise ValueError(f"task {task!r} belongs to the {spec.paper} experiment, not the {paper} one; "
+                         f"{paper} tasks: {', '.join(TASKS.names(paper=paper))}")
+    return Experiment(name=f"{paper}_{task}", prog=f"{paper}_{task}", presets=paper, schema=schema,
+                      description=description.format(task=task, what=spec.description),
+                      run=f"{pipeline}:run_pipeline", plan=f"{pipeline}:stage_plan", fixed=(f"task={task}",),
+                      reuse=f"{pipeline}:reuse_data_stages" if reuse else None,
+                      check_reuse=f"{pipeline}:check_data_reusable" if reuse else None)
+
+
 def parser(exp: Experiment) -> argparse.ArgumentParser:
     schema = _resolve(exp.schema)
     fixed = {f.split("=")[0] for f in exp.fixed}

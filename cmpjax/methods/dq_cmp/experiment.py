@@ -11,14 +11,6 @@ from cmpjax.harness import cli
 
 def experiment(task: str) -> cli.Experiment:
     """The DQ-CMP experiment on registered task ``task`` (``shoe``)."""
-    from cmpjax.sim.tasks import TASKS
-    spec = TASKS.get(task)
-    if spec.paper != "dq_cmp":
-        raise ValueError(f"task {task!r} belongs to the {spec.paper} experiment, not DQ-CMP's; "
-                         f"DQ-CMP tasks: {', '.join(TASKS.names(paper='dq_cmp'))}")
-    return cli.Experiment(
-        name=f"dq_cmp_{task}", prog=f"dq_cmp_{task}", presets="dq_cmp",
-        schema="cmpjax.methods.dq_cmp.config:DQCMPConfig",
-        description=f"DQ-CMP vs DQ-DMP on {task} ({spec.description}): DQ-CMP Figs. 4-6 and 9-10 in simulation",
-        run="cmpjax.methods.dq_cmp.pipeline:run_pipeline", plan="cmpjax.methods.dq_cmp.pipeline:stage_plan",
-        fixed=(f"task={task}",))
+    return cli.task_experiment("dq_cmp", task, schema="cmpjax.methods.dq_cmp.config:DQCMPConfig",
+                               pipeline="cmpjax.methods.dq_cmp.pipeline",
+                               description="DQ-CMP vs DQ-DMP on {task} ({what}): DQ-CMP Figs. 4-6 and 9-10 in simulation")

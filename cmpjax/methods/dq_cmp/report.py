@@ -187,3 +187,27 @@ def generalization_figure(gen: dict, dmp: dict, path: str, index: int = 0) -> No
         a.grid(alpha=0.3)
     fig.tight_layout()
     save_png(fig, path)
+
+
+def trial_figure(t, tcp_pos, ref_pos, wrench, ff, path: str, title: str) -> None:
+    """One trial over time: TCP position against the primitive's (x, y, z), the sensed force on the
+    robot and the feed-forward force the robot applied (``ff``), all in the base frame."""
+    import matplotlib.pyplot as plt
+    import textwrap
+    from cmpjax.eval.plots import save_png
+    fig, ax = plt.subplots(2, 3, figsize=(11, 5), sharex=True)
+    for i, name in enumerate("xyz"):
+        ax[0, i].plot(t, ref_pos[:, i], "k--", lw=1, label="DQ-DMP reference")
+        ax[0, i].plot(t, tcp_pos[:, i], "b-", lw=1.2, label="TCP")
+        ax[0, i].set_title(f"{name} [m]", fontsize=9)
+        ax[1, i].plot(t, wrench[:, i], "r-", lw=1, label="sensed (on the robot)")
+        ax[1, i].plot(t, ff[:, i], "g-", lw=1, label="feed-forward (by the robot)")
+        ax[1, i].set_title(f"F_{name} [N]", fontsize=9)
+        ax[1, i].set_xlabel("t [s]")
+    ax[0, 0].legend(fontsize=7)
+    ax[1, 0].legend(fontsize=7)
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+    fig.suptitle(textwrap.fill(title, 110), fontsize=9)
+    fig.tight_layout()
+    save_png(fig, path)

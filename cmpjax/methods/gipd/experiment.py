@@ -12,17 +12,9 @@ from cmpjax.harness import cli
 
 def experiment(task: str) -> cli.Experiment:
     """The GIPD experiment on registered task ``task`` (``boxflip``, ``boxflip_fr3``, ``mcb``, ``lego``)."""
-    from cmpjax.sim.tasks import TASKS
-    spec = TASKS.get(task)
-    if spec.paper != "gipd":
-        raise ValueError(f"task {task!r} belongs to the {spec.paper} experiment, not GIPD's; "
-                         f"GIPD tasks: {', '.join(TASKS.names(paper='gipd'))}")
-    return cli.Experiment(
-        name=f"gipd_{task}", prog=f"gipd_{task}", presets="gipd", schema="cmpjax.methods.gipd.config:GIPDConfig",
-        description=f"GIPD vs DP vs ACP on {task} ({spec.description}): GIPD Tables II-IV in simulation",
-        run="cmpjax.methods.gipd.pipeline:run_pipeline", plan="cmpjax.methods.gipd.pipeline:stage_plan",
-        fixed=(f"task={task}",), reuse="cmpjax.methods.gipd.pipeline:reuse_data_stages",
-        check_reuse="cmpjax.methods.gipd.pipeline:check_data_reusable")
+    return cli.task_experiment("gipd", task, schema="cmpjax.methods.gipd.config:GIPDConfig",
+                               pipeline="cmpjax.methods.gipd.pipeline", reuse=True,
+                               description="GIPD vs DP vs ACP on {task} ({what}): GIPD Tables II-IV in simulation")
 
 
 def main(task: str, argv: Sequence[str] | None = None) -> str:
