@@ -46,6 +46,7 @@ def run_dir(tmp_path_factory):
 
 def test_outputs_written(run_dir):
     for name in ("config.yaml", "stages.json", "metrics.json", "tables.md", "log.txt", "fig4_gipd_rollout.png",
+                 "fig4_dp_rollout.png", "fig4_acp_rollout.png",
                  "fig_success.png"):
         assert (run_dir / name).is_file(), name
     m = json.loads((run_dir / "metrics.json").read_text())

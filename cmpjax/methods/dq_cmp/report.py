@@ -7,13 +7,16 @@ from __future__ import annotations
 
 import os
 
+import jax.numpy as jnp
 import numpy as np
 
 from cmpjax.eval import tables
 from cmpjax.eval.metrics import wilson_interval
 from cmpjax.harness import results as hresults
 from cmpjax.io.runs import atomic_write_json, atomic_write_text, load_npz
+from cmpjax.geometry import dual_quaternion as dq
 from cmpjax.methods import METHODS
+from cmpjax.primitives import dq_dmp, wrench_primitive
 
 FORCE_AXES = ("F_x", "F_y", "F_z")
 
@@ -91,8 +94,10 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
         primitive_figure(load_npz(os.path.join(data, "record.npz")), cfg,
                          os.path.join(run_dir, "fig5_wrench_primitive.png"))
         if gen:
+            dmp_config = dq_dmp.DQDMPConfig(n_basis=cfg.dmp.n_basis, damping=cfg.dmp.damping,
+                                            filter_omega=cfg.dmp.filter_omega)
             generalization_figure(load_npz(os.path.join(data, "generalization.npz")),
-                                  load_npz(os.path.join(data, "dmp.npz")),
+                                  load_npz(os.path.join(data, "dmp.npz")), dmp_config,
                                   os.path.join(run_dir, "fig9_10_generalization.png"))
     return md
 
@@ -129,10 +134,8 @@ def fig6_figure(cells: dict, path: str, names: dict, title: str) -> None:
 
 def primitive_figure(rec: dict, cfg, path: str) -> None:
     """Fig. 5: the measured wrench of the stiff replay from the demonstration pose and its primitive."""
-    import jax.numpy as jnp
     import matplotlib.pyplot as plt
     from cmpjax.eval.plots import save_png
-    from cmpjax.primitives import dq_dmp, wrench_primitive
     w = rec["wrench"][0]
     dt = float(rec["log_dt"])
     t = np.arange(w.shape[0]) * dt
@@ -152,20 +155,17 @@ def primitive_figure(rec: dict, cfg, path: str) -> None:
     save_png(fig, path)
 
 
-def generalization_figure(gen: dict, dmp: dict, path: str, index: int = 0) -> None:
-    """Figs. 9-10 for held-out pose ``index``: its DQ-DMP path against the filtered demonstration
-    (x-z plane), and the GP-predicted primitive against the wrench measured there."""
+def generalization_figure(gen: dict, dmp: dict, dmp_config, path: str, index: int = 0) -> None:
+    """Figs. 9-10 for held-out pose ``index``: its DQ-DMP path (``dmp_config``, the run's
+    ``DQDMPConfig``) against the filtered demonstration (x-z plane), and the GP-predicted
+    primitive against the wrench measured there."""
     import matplotlib.pyplot as plt
     from cmpjax.eval.plots import save_png
-    from cmpjax.geometry import dual_quaternion as dq
-    import jax.numpy as jnp
     filt = np.asarray(dq.to_pose(jnp.asarray(dmp["filtered"]))[0])
-    from cmpjax.primitives import dq_dmp
-    cfg = dq_dmp.DQDMPConfig(n_basis=dmp["weights"].shape[-1])
     params = dq_dmp.DQDMPParams(weights=jnp.asarray(dmp["weights"]), goal=jnp.asarray(dmp["goal"]),
                                 tau=jnp.asarray(dmp["tau"]))
     x0 = dq.from_pose(jnp.asarray(gen["pos"][index]), jnp.asarray(gen["quat"][index]))
-    path_new = np.asarray(dq.to_pose(dq_dmp.rollout(cfg, params, x0, filt.shape[0] - 1, float(dmp["dt"])))[0])
+    path_new = np.asarray(dq.to_pose(dq_dmp.rollout(dmp_config, params, x0, filt.shape[0] - 1, float(dmp["dt"])))[0])
     dt = float(gen["log_dt"])
     t = np.arange(gen["measured"].shape[1]) * dt
     fig, ax = plt.subplots(1, 4, figsize=(14, 3))

@@ -74,7 +74,6 @@ def merge_runs(run_dirs, out_dir: str) -> str:
     runs.atomic_write_text(os.path.join(out_dir, "config.yaml"), hconfig.to_yaml(cfg))
     info = {k: m0[k] for k in INFO_KEYS}
     info["merged_from"] = {x: os.path.abspath(owner[x]) for x in order}
-    gipd_log = os.path.join(owner["gipd"], "data", "eval_gipd_nominal.npz") if "gipd" in owner else None
-    if gipd_log is not None and not os.path.isfile(gipd_log):
-        gipd_log = None   # evaluation logs not kept (e.g. an unpacked run.tgz): no Fig. 4 plot
-    return render_report(out_dir, cfg, info, results, gipd_log)
+    logs = {x: os.path.join(owner[x], "data", f"eval_{x}_nominal.npz") for x in order}
+    logs = {x: p for x, p in logs.items() if os.path.isfile(p)}   # logs not kept (an unpacked run.tgz): no Fig. 4
+    return render_report(out_dir, cfg, info, results, logs)

@@ -481,7 +481,8 @@ def write_report(ctx: Context, results: dict) -> str:
     """Tables II-IV (Markdown), metrics JSON and figures; returns the Markdown."""
     info = {"task": ctx.task.name, "backend": ctx.backend_kind, "device": ctx.device, "seed": ctx.cfg.seed,
             "train_seed": ctx.train_seed}
-    return render_report(ctx.run_dir, ctx.cfg, info, results, ctx.path("eval_gipd_nominal.npz"))
+    return render_report(ctx.run_dir, ctx.cfg, info, results,
+                         {m: ctx.path(f"eval_{m}_nominal.npz") for m in ctx.cfg.eval.methods})
 
 
 def check_data_reusable(src_run: str, cfg: GIPDConfig) -> None:

@@ -2,8 +2,8 @@
 
 Written by the shared results writer (:mod:`cmpjax.harness.results`) into the run folder:
 ``tables.md``, ``metrics.json``, ``fig_success.png`` (success with 95% intervals and the stacked
-trial outcomes per method and condition), ``fig4_gipd_rollout.png`` (GIPD Fig. 4) and the list of
-the clips stage's GIFs (``clips/*.gif``).
+trial outcomes per method and condition), ``fig4_<method>_rollout.png`` (GIPD Fig. 4, per method)
+and the list of the clips stage's GIFs (``clips/*.gif``).
 """
 from __future__ import annotations
 
@@ -27,11 +27,11 @@ def _clips_markdown(clips: dict | None) -> str:
             + tables.markdown_table(["Clip", "Method", "Condition", "Trial", "Outcome"], rows) + "\n")
 
 
-def render_report(run_dir: str, cfg, info: dict, results: dict, gipd_log: str | None) -> str:
+def render_report(run_dir: str, cfg, info: dict, results: dict, eval_logs: dict[str, str] | None) -> str:
     """Write ``tables.md``, ``metrics.json`` (``info`` + ``results``) and the figures into ``run_dir``;
     returns the Markdown. ``cfg``: the run's ``GIPDConfig``; ``info`` holds ``task, backend,
-    device, seed, train_seed``; ``gipd_log`` is GIPD's nominal evaluation log
-    (``eval_gipd_nominal.npz``) for the Fig. 4 plot, or None."""
+    device, seed, train_seed``; ``eval_logs`` maps methods to their nominal evaluation logs
+    (``eval_<method>_nominal.npz``) for the Fig. 4 plot of each (``fig4_<method>_rollout.png``)."""
     from cmpjax.sim.tasks import TASKS
     task = info["task"]
     challenging = TASKS.get(task).challenging
@@ -70,9 +70,10 @@ def render_report(run_dir: str, cfg, info: dict, results: dict, gipd_log: str | 
     if cfg.eval.plot:
         hresults.comparison_figure({"nominal": ev["nominal"], challenging: ev["challenging"]},
                                    os.path.join(run_dir, "fig_success.png"), f"GIPD {task}: {caption}", names)
-        if "gipd" in ev["nominal"] and gipd_log is not None:
-            from cmpjax.eval import plots
-            from cmpjax.methods.gipd.episodes import Episodes
-            plots.gip_rollout_figure(Episodes.load(gipd_log), 0, os.path.join(run_dir, "fig4_gipd_rollout.png"),
-                                     title=f"GIPD {task}")
+        from cmpjax.eval import plots
+        from cmpjax.methods.gipd.episodes import Episodes
+        for m, path in (eval_logs or {}).items():
+            if m in ev["nominal"]:
+                plots.gip_rollout_figure(Episodes.load(path), 0, os.path.join(run_dir, f"fig4_{m}_rollout.png"),
+                                         title=f"{names[m]} {task}")
     return md

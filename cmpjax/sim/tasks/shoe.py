@@ -35,6 +35,7 @@ sum of the adhesive's pull) never above ``SHOE_FORCE_LIMIT``. Conditions: ``nomi
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -129,7 +130,6 @@ class ShoeSole(Task):
     @property
     def robot_info(self):
         """FR3 with a flat gripper pad; null-space posture = the nominal grasp configuration."""
-        import dataclasses
         return dataclasses.replace(robots.fr3_info(tool="flat"), q_home=tuple(float(v) for v in self.grasp_q()))
 
     def glue_k(self, condition: str) -> float:
@@ -175,18 +175,15 @@ class ShoeSole(Task):
 
     @functools.lru_cache(maxsize=None)
     def model(self, condition: str = "nominal") -> mujoco.MjModel:
-        """Compiled model (cached); its grasp weld is set for the nominal start."""
-        spec = self.build_spec(condition)
-        m = spec.compile()
-        return m
+        """Compiled model (cached). Its own grasp weld pose is MuJoCo's default (from ``qpos0``);
+        every world gets its own through ``physics_at`` (``eq_data``)."""
+        return self.build_spec(condition).compile()
 
     @functools.lru_cache(maxsize=None)
     def grasp_q(self) -> np.ndarray:
         """(7,) FR3 joint angles at the nominal grasp pose."""
-        spec = self.build_spec("nominal")
-        m = spec.compile()
         p, q = tab_grasp_pose()
-        return robots.solve_ik(m, robots.fr3_info(tool="flat"), p, q, q0=FR3_IK_SEED)
+        return robots.solve_ik(self.model("nominal"), robots.fr3_info(tool="flat"), p, q, q0=FR3_IK_SEED)
 
     def _eq_data(self, m: mujoco.MjModel, q_arm) -> np.ndarray:
         """(neq, neqdata) model ``eq_data`` with the grasp weld holding the tab where it lies when
