@@ -10,6 +10,7 @@ is made, and says why rendering cannot run, so callers skip clips with one line 
 """
 from __future__ import annotations
 
+import functools
 import io
 import os
 
@@ -17,9 +18,6 @@ import mujoco
 import numpy as np
 
 from cmpjax.io.runs import atomic_write_bytes
-
-_GL_PROBE: list = []
-
 
 def _headless_context() -> None:
     """Without a display and with ``MUJOCO_GL`` unset, make MuJoCo's renderers use EGL."""
@@ -30,19 +28,17 @@ def _headless_context() -> None:
     gl_context.GLContext = GLContext
 
 
+@functools.lru_cache(maxsize=None)
 def gl_unavailable() -> str | None:
-    """None when an offscreen MuJoCo renderer can be made here, else the reason (one line)."""
-    if not _GL_PROBE:
-        try:
-            _headless_context()
-            m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
-            r = mujoco.Renderer(m, 8, 8)
-            r.close()
-            _GL_PROBE.append(None)
-        except Exception as e:  # noqa: BLE001 -- any GL failure means: no clips on this machine
-            _GL_PROBE.append(f"no OpenGL for MuJoCo's renderer (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: "
-                             f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
-    return _GL_PROBE[0]
+    """None when an offscreen MuJoCo renderer can be made here, else the reason (one line); probed once."""
+    try:
+        _headless_context()
+        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
+        mujoco.Renderer(m, 8, 8).close()
+        return None
+    except Exception as e:  # noqa: BLE001 -- any GL failure means: no clips on this machine
+        return (f"no OpenGL for MuJoCo's renderer (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: "
+                f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
 
 
 def _add_geom(scene, **kw):

@@ -28,30 +28,30 @@ from cmpjax.sim import rollout
 class Skill:
     """The learned motion shared by every world: DQ-DMP hyperparameters (static) and parameters.
 
+    ``dt`` (static): the control period [s] the DQ-DMP is integrated over per tick.
     ``feed_twist`` (static): damp the velocity error against the DQ-DMP's own twist, ``D_w (v_d - J qd)``.
     Eq. 18 as printed damps ``J qd`` against zero (``feed_twist=False``): the damping then drags
     against the primitive's own motion, a force the recorded wrench cannot contain, so at low
     stiffness the execution lags the phase its feed-forward is indexed by (docs/results/dq_cmp_shoe.md)."""
     config: dq_dmp.DQDMPConfig
     params: dq_dmp.DQDMPParams
+    dt: float = struct.field(pytree_node=False, default=0.002)
     feed_twist: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
 class ExecutorState:
     """One world: ``dmp`` (DQDMPState), ``weights (6, N)`` feed-forward wrench primitive [N, Nm],
-    ``k_w ()`` stiffness, ``dt ()`` control period [s]."""
+    ``k_w ()`` stiffness."""
     dmp: dq_dmp.DQDMPState
     weights: jnp.ndarray
     k_w: jnp.ndarray
-    dt: jnp.ndarray
 
 
-def init_states(skill: Skill, x0, weights, k_w, dt: float) -> ExecutorState:
+def init_states(skill: Skill, x0, weights, k_w) -> ExecutorState:
     """Batched executor states: start poses ``x0 (B, 8)``, weights ``(B, 6, N)``, stiffness ``k_w (B,)``."""
-    B = x0.shape[0]
     return ExecutorState(dmp=dq_dmp.init(skill.config, skill.params, x0), weights=jnp.asarray(weights, jnp.float32),
-                         k_w=jnp.asarray(k_w, jnp.float32), dt=jnp.full((B,), dt, jnp.float32))
+                         k_w=jnp.asarray(k_w, jnp.float32))
 
 
 def feed_forward(skill: Skill, weights, t) -> jnp.ndarray:
@@ -69,7 +69,7 @@ def executor_step(skill: Skill, es: ExecutorState, plan, obs, wrench, t_plan, ke
     if skill.feed_twist:   # body twist [v, omega] of the DMP -> world frame
         vel = jnp.concatenate([quaternion.rotate(quat, es.dmp.twist[:3]), quaternion.rotate(quat, es.dmp.twist[3:])])
     ref = impedance.impedance_ref(pos, quat, k, k, vel=vel, wrench_ff=feed_forward(skill, es.weights, es.dmp.t))
-    dmp_state, _ = dq_dmp.step(skill.config, skill.params, es.dmp, es.dt)
+    dmp_state, _ = dq_dmp.step(skill.config, skill.params, es.dmp, skill.dt)
     return es.replace(dmp=dmp_state), ref, {"t_dmp": es.dmp.t}
 
 
@@ -95,8 +95,10 @@ def run(backend, task, physics, skill: Skill, x0, weights, k_w, *, key, duration
     """Closed-loop batch: world ``b`` runs the primitive from ``x0[b]`` at stiffness ``k_w[b]`` with
     feed-forward weights ``weights[b]`` (zeros: DQ-DMP). Returns the rollout result."""
     ctrl, ip = controller(task.robot_info, float(task.control_dt), float(damping_ratio))
+    if abs(skill.dt - task.control_dt) > 1e-12:
+        raise ValueError(f"the skill integrates over dt = {skill.dt} s but {task.name} controls every {task.control_dt} s")
     B = x0.shape[0]
-    es0 = init_states(skill, x0, weights, k_w, task.control_dt)
+    es0 = init_states(skill, x0, weights, k_w)
     return rollout.rollout(backend, task, physics, no_policy, rollout.ParamFn(executor_step, skill), key=key,
                            impedance_params=ip, controller_fn=ctrl, policy_state0=jnp.zeros((B,)),
                            executor_state0=es0, states_batched=True, duration_s=duration_s,

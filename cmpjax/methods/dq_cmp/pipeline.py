@@ -79,8 +79,13 @@ class Context:
             d = load_npz(self.path("dmp.npz"))
             self._skill = ex.Skill(self.dmp_config, dq_dmp.DQDMPParams(
                 weights=jnp.asarray(d["weights"]), goal=jnp.asarray(d["goal"]), tau=jnp.asarray(d["tau"])),
-                feed_twist=self.cfg.eval.feed_twist)
+                dt=float(self.task.control_dt), feed_twist=self.cfg.eval.feed_twist)
         return self._skill
+
+    def eval_poses(self, condition: str) -> tuple[np.ndarray, np.ndarray]:
+        """The ``eval.poses`` held-out start poses of ``condition`` (shared by every cell and the
+        generalization study; a draw disjoint from the training poses')."""
+        return self.task.start_poses(self.key_for(f"eval_poses_{condition}"), self.cfg.eval.poses)
 
     def log_every(self, rate_hz: float) -> int:
         """Control ticks per logged frame for about ``rate_hz`` (a divisor of the policy period)."""
@@ -183,7 +188,7 @@ def stage_eval(ctx: Context, condition: str, models: dict) -> dict:
     """Every method x stiffness x held-out pose in one batch (``models[method]`` from its ``load``)."""
     cfg = ctx.cfg
     P, ks, methods = cfg.eval.poses, np.asarray(cfg.eval.k_w, float), list(cfg.eval.methods)
-    pos, quat = ctx.task.start_poses(ctx.key_for(f"eval_poses_{condition}"), P)
+    pos, quat = ctx.eval_poses(condition)
     x0 = dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))
     cells = [(m, k) for m in methods for k in ks]
     W = np.concatenate([np.repeat(METHODS.get(m).load_impl().feed_forward(models[m], x0)[None], len(ks), 0).reshape(-1, 6, ctx.dmp_config.n_basis)
@@ -232,8 +237,7 @@ def stage_generalization(ctx: Context, gp_model) -> dict:
     from cmpjax.methods.dq_cmp.methods import DQCMP
     n = ctx.cfg.eval.generalization_poses
     cond = ctx.cfg.eval.conditions[0]
-    pos, quat = ctx.task.start_poses(ctx.key_for(f"eval_poses_{cond}"), ctx.cfg.eval.poses)
-    pos, quat = pos[:n], quat[:n]
+    pos, quat = (a[:n] for a in ctx.eval_poses(cond))
     N = ctx.dmp_config.n_basis
     res, phys, log_dt, _ = ctx.run("generalization", cond, pos, quat, np.full(n, ctx.cfg.record.k_w),
                                    np.zeros((n, 6, N)), ctx.cfg.record.rate_hz)

@@ -286,7 +286,7 @@ class ShoeSole(Task):
         f = Events.none()
         ev = f.replace(contact=jnp.any(~released), success=jnp.all(released), progress=progress)
         # The shoe force needs the world's adhesive stiffness, which events_step does not see: the
-        # nominal force per unit k is tracked and scaled in `success` (k enters linearly).
+        # force per unit k is tracked and scaled by `peak_shoe_force` (k enters linearly).
         peak = jnp.maximum(peak, self.shoe_force(1.0, obs, D))
         return (D, peak), ev
 
