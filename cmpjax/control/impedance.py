@@ -76,6 +76,14 @@ def impedance_params(robot_info, *, control_dt: float = 0.002, damping_ratio: fl
         hold_damping=jnp.asarray(hold_damping, f))
 
 
+def impedance_params_per_arm(robot_infos, **kwargs) -> ImpedanceParams:
+    """:func:`impedance_params` of every arm of a scene (``Task.robot_infos``; same ``kwargs`` for
+    all): one arm's as they are, several stacked on a leading ``(A,)`` axis (each arm keeps its own
+    posture and limits), the form ``sim.rollout`` takes for that scene."""
+    per_arm = [impedance_params(info, **kwargs) for info in robot_infos]
+    return per_arm[0] if len(per_arm) == 1 else jax.tree_util.tree_map(lambda *x: jnp.stack(x), *per_arm)
+
+
 @struct.dataclass
 class ImpedanceRef:
     """Impedance reference (one world).

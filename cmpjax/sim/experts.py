@@ -35,6 +35,7 @@ from cmpjax.control import impedance
 from cmpjax.geometry import quaternion
 from cmpjax.sim import backends, rollout
 from cmpjax.sim.tasks import boxflip as _bf
+from cmpjax.sim.tasks import foam as _foam
 from cmpjax.sim.tasks import lego as _lego
 from cmpjax.sim.tasks import mcb as _mcb
 from cmpjax.sim.tasks import shoe as _shoe
@@ -266,6 +267,34 @@ class ShoeExpert:
         return s, impedance.impedance_ref(pos, quat, self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3))
 
 
+class FoamExpert:
+    """The bimanual foam-in-box demonstration (DQ-CMP Fig. 7): both arms bend the strip into a U
+    above the box (ends turned down and drawn together, ``bend_s`` s) and then lower it in
+    (``insert_s`` s), on min-jerk paths through the task's ``bend_pose`` to its ``insert_pose``,
+    tracked stiffly (``k_pos`` N/m, ``k_rot`` Nm/rad) per arm. State and references carry the arm axis."""
+
+    def __init__(self, task, *, bend_s=2.0, insert_s=1.5, k_pos=1500.0, k_rot=60.0):
+        self.task, self.bend_s, self.insert_s, self.k_pos, self.k_rot = task, bend_s, insert_s, k_pos, k_rot
+        self.bend = tuple(jnp.asarray(a, jnp.float32) for a in _foam.bend_pose())
+        self.insert = tuple(jnp.asarray(a, jnp.float32) for a in _foam.insert_pose())
+
+    def init(self, obs: SimObs) -> PathState:
+        return PathState(pos=obs.robot.tcp_pos, quat=obs.robot.tcp_quat, t0=obs.time)
+
+    def pose(self, s: PathState, t):
+        """Scripted TCP poses ``(pos (2, 3), quat (2, 4))`` at time ``t`` [s]."""
+        u1 = min_jerk((t - s.t0) / self.bend_s)
+        u2 = min_jerk((t - s.t0 - self.bend_s) / self.insert_s)
+        pos = s.pos + u1 * (self.bend[0] - s.pos) + u2 * (self.insert[0] - self.bend[0])
+        quat = jax.vmap(quaternion.slerp, in_axes=(0, 0, None))(s.quat, self.bend[1], u1)
+        return pos, quat
+
+    def step(self, s: PathState, obs: SimObs, wrench):
+        pos, quat = self.pose(s, obs.time)
+        ref = jax.vmap(lambda p, q: impedance.impedance_ref(p, q, self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3)))
+        return s, ref(pos, quat)
+
+
 # ------------------------------------------------------------------------------------------------
 # Direct replay
 # ------------------------------------------------------------------------------------------------
@@ -332,7 +361,8 @@ class Hold:
         return (obs.robot.tcp_pos, obs.robot.tcp_quat)
 
     def step(self, s, obs: SimObs, wrench):
-        return s, impedance.impedance_ref(s[0], s[1], self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3))
+        ref = lambda p, q: impedance.impedance_ref(p, q, self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3))
+        return s, (ref if s[0].ndim == 1 else jax.vmap(ref))(s[0], s[1])   # one arm, or (A,) arms
 
 
 class Either:
@@ -396,7 +426,7 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
     def executor_fn(es, plan, obs, wrench, t_plan, k):
         return controller.step(es, obs, wrench)
 
-    ip = impedance.impedance_params(task.robot_info, control_dt=task.control_dt)
+    ip = impedance.impedance_params_per_arm(task.robot_infos, control_dt=task.control_dt)
     return rollout.rollout(be, task, physics, policy_fn, executor_fn, key=jax.random.PRNGKey(0) if key is None else key,
                            impedance_params=ip, policy_state0=jnp.zeros((B,)), executor_state0=state0,
                            states_batched=True, duration_s=duration_s, log_every=1)

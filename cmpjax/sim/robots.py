@@ -2,8 +2,10 @@
 
 Builders add the robot to a given spec (so a task scene adds its own objects around it) and return
 a static ``RobotInfo``. Names are fixed per robot kind, so ``robot_info(kind)`` gives the same
-``RobotInfo`` without building. Both robots are mounted with their base at the world origin, so
-"world" and "base" frames coincide (the papers' base-frame wrench is the world-frame wrench).
+``RobotInfo`` without building. Both robots are mounted with their base at the world origin by
+default, so "world" and "base" frames coincide (the papers' base-frame wrench is the world-frame
+wrench); a bimanual scene adds a second FR3 under a name prefix at its own base pose, and every
+observation and command stays in the world frame.
 
 Collision: robot geoms use ``contype=2, conaffinity=1``: they collide with ordinary scene geoms
 (``contype=conaffinity=1``, MuJoCo's default) but never with each other.
@@ -232,8 +234,9 @@ FR3_ARMATURE = (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05)  # reconstruction: reflect
 
 def add_fr3(spec: mujoco.MjSpec, *, tool: str = "finger", tip_length: float = 0.1, tip_radius: float = 0.008,
             tool_mass: float = 0.2, inertials=FR3_INERTIALS, armature=FR3_ARMATURE, damping: float = 0.0,
-            menagerie_dir: str | None = None) -> RobotInfo:
-    """Add a Franka FR3 (torque-controlled) at the world origin of ``spec``.
+            menagerie_dir: str | None = None, prefix: str = "", base_pos=(0.0, 0.0, 0.0),
+            base_quat=(1.0, 0.0, 0.0, 0.0)) -> RobotInfo:
+    """Add a Franka FR3 (torque-controlled) to ``spec``, its base at the world origin by default.
 
     Kinematics: Franka's modified DH parameters (``FR3_DH``, flange d = 0.107 m), body ``fr3_link{i}``
     in DH frame i, hinge ``fr3_joint{i}`` about its z axis. Joint position limits (MuJoCo limit
@@ -244,9 +247,13 @@ def add_fr3(spec: mujoco.MjSpec, *, tool: str = "finger", tip_length: float = 0.
     Args:
       menagerie_dir: optional path to a local MuJoCo Menagerie ``franka_fr3`` folder; its
         ``assets/link{i}*.obj`` meshes are added as visual-only geoms (no collision).
+      prefix: prepended to every name (bodies, joints, actuators, the site), so that a second arm
+        (``prefix="r_"``: ``r_fr3_joint1``, ``r_tcp``, ...) does not collide with the first.
+      base_pos, base_quat: pose of the base ``fr3_link0`` in the world [m, wxyz]. Off the origin,
+        the world frame (of every observation and command) is no longer this arm's base frame.
     """
     parent = spec.worldbody
-    base = parent.add_body(name="fr3_link0")
+    base = parent.add_body(name=prefix + "fr3_link0", pos=list(base_pos), quat=list(base_quat))
     _robot_geom(base, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[-0.04, 0, 0.075, -0.04, 0, 0.12],
                 size=[0.07, 0, 0], rgba=[0.9, 0.9, 0.9, 1])
     caps_by_link = {i: [c for c, l in zip(FR3_CAPSULES, FR3_CAPSULE_LINK) if l == i] for i in range(1, 8)}
@@ -254,12 +261,12 @@ def add_fr3(spec: mujoco.MjSpec, *, tool: str = "finger", tip_length: float = 0.
     parent = base
     for i, ((a, d, alpha), (m, com, inert)) in enumerate(zip(FR3_DH, inertials), start=1):
         pos = np.array([a, 0.0, 0.0]) + _rotate(_quat_axis_angle([1, 0, 0], alpha), np.array([0.0, 0.0, d]))
-        body = parent.add_body(name=f"fr3_link{i}", pos=pos.tolist(), quat=_quat_axis_angle([1, 0, 0], alpha).tolist())
+        body = parent.add_body(name=f"{prefix}fr3_link{i}", pos=pos.tolist(), quat=_quat_axis_angle([1, 0, 0], alpha).tolist())
         body.mass = float(m)
         body.ipos = list(com)
         body.fullinertia = list(inert)
         body.explicitinertial = True
-        j = body.add_joint(name=FR3_JOINTS[i - 1], type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
+        j = body.add_joint(name=prefix + FR3_JOINTS[i - 1], type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
         limit_hinge(spec, j, FR3_Q_MIN[i - 1], FR3_Q_MAX[i - 1])
         j.solref_limit = [0.005, 1.0]   # stiff limit constraint (penetration < 0.02 rad at 87 Nm)
         j.armature = float(armature[i - 1])
@@ -269,43 +276,44 @@ def add_fr3(spec: mujoco.MjSpec, *, tool: str = "finger", tip_length: float = 0.
                         rgba=[0.95, 0.95, 0.95, 1])
         links.append(body)
         parent = body
-    tool_body = parent.add_body(name="fr3_tool", pos=[0, 0, FR3_FLANGE_D])
+    tool_body = parent.add_body(name=prefix + "fr3_tool", pos=[0, 0, FR3_FLANGE_D])
     tool_body.mass = float(tool_mass)
     tool_body.inertia = [1e-4, 1e-4, 1e-4]
     tool_body.ipos = [0, 0, 0.02]
     tool_body.explicitinertial = True
     _visual_geom(tool_body, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=[0, 0, 0.005], size=[0.03, 0.005, 0],
                  rgba=[0.3, 0.3, 0.35, 1])
-    tip_geom, tcp_z = _add_tip(tool_body, tool, tip_length, tip_radius, "fr3_")
-    tool_body.add_site(name="tcp", pos=[0, 0, tcp_z], size=[0.005, 0, 0])
+    tip_geom, tcp_z = _add_tip(tool_body, tool, tip_length, tip_radius, prefix + "fr3_")
+    tool_body.add_site(name=prefix + "tcp", pos=[0, 0, tcp_z], size=[0.005, 0, 0])
     for i, name in enumerate(FR3_JOINTS):
-        act = spec.add_actuator(name=f"fr3_motor{i + 1}", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act = spec.add_actuator(name=f"{prefix}fr3_motor{i + 1}", target=prefix + name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_motor()
         act.ctrllimited = True
         act.ctrlrange = [-FR3_TAU_MAX[i], FR3_TAU_MAX[i]]
     if menagerie_dir is not None:
-        _add_menagerie_visuals(spec, links, menagerie_dir)
-    return fr3_info(tool=tool)
+        _add_menagerie_visuals(spec, links, menagerie_dir, prefix)
+    return fr3_info(tool=tool, prefix=prefix)
 
 
-def _add_menagerie_visuals(spec: mujoco.MjSpec, links, menagerie_dir: str) -> None:
+def _add_menagerie_visuals(spec: mujoco.MjSpec, links, menagerie_dir: str, prefix: str = "") -> None:
     """Attach Menagerie FR3 meshes (DH link frames, like ours) as visual-only geoms."""
     assets = os.path.join(menagerie_dir, "assets")
     if not os.path.isdir(assets):
         raise ValueError(f"menagerie_dir must contain an 'assets' folder, got {menagerie_dir!r}")
     for i, body in enumerate(links):
         for path in sorted(glob.glob(os.path.join(assets, f"link{i}*.obj"))):
-            mesh_name = f"fr3_vis_{os.path.splitext(os.path.basename(path))[0]}"
+            mesh_name = f"{prefix}fr3_vis_{os.path.splitext(os.path.basename(path))[0]}"
             spec.add_mesh(name=mesh_name, file=os.path.abspath(path))
             g = _visual_geom(body, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh_name)
             g.group = 2
 
 
-def fr3_info(tool: str = "finger") -> RobotInfo:
-    """RobotInfo of ``add_fr3`` (no build needed)."""
-    return RobotInfo(kind="fr3", joints=FR3_JOINTS, actuators=tuple(f"fr3_motor{i}" for i in range(1, 8)),
-                     tcp_site="tcp", ee_body="fr3_tool",
-                     tip_geom={"finger": "fr3_finger", "flat": "fr3_pad", "none": ""}[tool],
+def fr3_info(tool: str = "finger", prefix: str = "") -> RobotInfo:
+    """RobotInfo of ``add_fr3`` with this ``tool`` and name ``prefix`` (no build needed)."""
+    return RobotInfo(kind="fr3", joints=tuple(prefix + j for j in FR3_JOINTS),
+                     actuators=tuple(f"{prefix}fr3_motor{i}" for i in range(1, 8)),
+                     tcp_site=prefix + "tcp", ee_body=prefix + "fr3_tool",
+                     tip_geom={"finger": prefix + "fr3_finger", "flat": prefix + "fr3_pad", "none": ""}[tool],
                      q_home=FR3_Q_HOME, q_min=FR3_Q_MIN, q_max=FR3_Q_MAX, qd_max=FR3_QD_MAX, tau_max=FR3_TAU_MAX)
 
 

@@ -3,11 +3,14 @@
     every policy_dt:   policy_state, plan = policy_fn(policy_state, obs, key)            (replan)
     every control_dt:  sensing_state, wrench = sensing.estimate_wrench(...)
                        exec_state, ref = executor_fn(exec_state, plan, obs, wrench, t_plan, key)
-                       tau = controller_fn(ref, obs.robot, tau_prev)   (default: impedance_torque)
+                       tau = controller_fn(impedance_params, obs.robot, ref, tau_prev)   (default: impedance_torque)
                        event_state, events = task.events_step(event_state, obs, wrench)
                        backend.step_control(worlds, tau, task.joint_torque(physics, obs, event_state))
 
-All user functions are pure and written for ONE world; the rollout vmaps them. A policy or executor
+All user functions are pure and written for ONE world; the rollout vmaps them. In a scene of
+``A > 1`` arms (``task.robot_infos``) the sensing filter and the controller run per arm (vmapped
+over the leading arm axis of ``obs.robot``), the executor returns an ``ImpedanceRef`` with a
+leading ``(A,)`` and the per-arm torques ``(A, n)`` go to the arms' actuators in order. A policy or executor
 given as a :class:`ParamFn` passes its parameters (network weights) as traced arguments, so
 rollouts that differ only in those weights (checkpoints of one training) share one compile. On a JAX backend
 (``mjx``) the whole rollout is one jitted function of nested ``lax.scan``s; on the ``mujoco``
@@ -42,7 +45,8 @@ class RolloutLog:
     """Decimated per-tick log, every field with leading ``(B, T)``.
 
     Attributes: time (s); tcp_pos (3); tcp_quat (4); tcp_vel (6); ref: ImpedanceRef; wrench (6)
-    sensed base-frame wrench; tau (n) commanded torque; contact_force (npair); body_pos (nbt, 3);
+    sensed base-frame wrench; tau (n) commanded torque (in a scene of ``A > 1`` arms these robot
+    fields carry an arm axis after ``(B, T)``: tcp_pos (B, T, A, 3), ...); contact_force (npair); body_pos (nbt, 3);
     joint_pos (njt); policy_obs (obs_dim) ``task.observe(obs)``, the policy's view of the tick (so
     datasets can be cut from logs); events: Events; aux: the executor's diagnostics dict ({} if
     none); failed (bool); reason (int32); qpos (nq) the whole scene's generalized positions, only
@@ -146,14 +150,16 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
       physics: PhysicsParams with leading (B,) axis.
       policy_fn: ``(policy_state, obs: SimObs, key) -> (policy_state, plan)``, called every policy_dt
         (a plain function or a :class:`ParamFn`; so may ``executor_fn`` be).
-      executor_fn: ``(exec_state, plan, obs: SimObs, wrench (6,), t_plan (), key) -> (exec_state,
+      executor_fn: ``(exec_state, plan, obs: SimObs, wrench (6,) or (A, 6), t_plan (), key) -> (exec_state,
         ImpedanceRef)`` or ``-> (exec_state, ImpedanceRef, aux)`` with ``aux`` a dict of arrays
         logged as ``RolloutLog.aux`` (executor diagnostics), every control tick; ``t_plan`` is the
         time since the last replan [s].
       key: PRNG key (sensor noise, policy and executor randomness).
-      impedance_params: for the default controller ``impedance.impedance_torque`` (rate-limited by
-        the previous command).  sensing_params: default ``sensing.sensing_params(dt=control_dt)``.
-      controller_fn: optional ``(ref, robot_state, tau_prev) -> tau`` replacing the impedance law.
+      impedance_params: for the controller (rate-limited by the previous command); with ``A > 1``
+        arms one per arm stacked on a leading axis (``impedance.impedance_params_per_arm``).
+        sensing_params: default ``sensing.sensing_params(dt=control_dt)``.
+      controller_fn: ``(impedance_params, robot_state, ref, tau_prev) -> tau`` for one arm (vmapped
+        over the arms of a multi-arm scene); default ``impedance.impedance_torque``.
       policy_state0, executor_state0: initial states for ONE world (broadcast), or (B, ...) if
         ``states_batched``.
       duration_s: episode length (default ``task.max_time_s``), rounded to whole policy steps.
@@ -174,6 +180,11 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
         raise ValueError(f"log_every must divide policy_dt / control_dt = {ticks}, got {log_every}")
     n_policy = policy_steps(task, duration_s)
     B = physics.qpos0.shape[0]
+    A = len(task.robot_infos)
+    if A > 1 and (jnp.ndim(impedance_params.q_null) != 2 or jnp.shape(impedance_params.q_null)[0] != A):
+        raise ValueError(f"task {task.name!r} has {A} arms: impedance_params needs one set per arm on a leading "
+                         f"axis (impedance.impedance_params_per_arm), got q_null of shape "
+                         f"{jnp.shape(impedance_params.q_null)}")
     if sensing_params is None:
         sensing_params = sensing.sensing_params(dt=task.control_dt)
     policy_fn, policy_params, policy_bound = _unbind(policy_fn)
@@ -204,6 +215,7 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
     if hit is not None and hit["task"] is task:
         return hit
     njt = len(task.sensors.tracked_joints)
+    A = len(task.robot_infos)
 
     def policy(hp, *args):
         return policy_fn(hp["policy_params"], *args) if policy_bound else policy_fn(*args)
@@ -211,16 +223,20 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
     def executor(hp, *args):
         return executor_fn(hp["executor_params"], *args) if executor_bound else executor_fn(*args)
 
-    def ctrl(ref, st, tau_prev, ip):
-        if controller_fn is None:
-            return impedance.impedance_torque(ip, st, ref, tau_prev)
-        return controller_fn(ref, st, tau_prev)
+    arm_ctrl = impedance.impedance_torque if controller_fn is None else controller_fn
+
+    def sense(params, robot, key, state):
+        if A == 1:
+            return sensing.estimate_wrench(params, robot, key, state)
+        return jax.vmap(sensing.estimate_wrench, in_axes=(None, 0, 0, 0))(params, robot, jax.random.split(key, A), state)
+
+    ctrl = arm_ctrl if A == 1 else jax.vmap(arm_ctrl)
 
     def world_tick(carry: _Carry, obs, plan, t_plan, key, phys, hp):
         k_s, k_e = jax.random.split(key)
-        s_state, wrench = sensing.estimate_wrench(hp["sensing"], obs.robot, k_s, carry.sensing_state)
+        s_state, wrench = sense(hp["sensing"], obs.robot, k_s, carry.sensing_state)
         e_state, ref, *aux = executor(hp, carry.executor_state, plan, obs, wrench, t_plan, k_e)
-        tau = ctrl(ref, obs.robot, carry.tau_prev, hp["impedance"])
+        tau = ctrl(hp["impedance"], obs.robot, ref, carry.tau_prev)
         ev_state, events = task.events_step(carry.event_state, obs, wrench)
         jt = task.joint_torque(phys, obs, ev_state)
         jt = jnp.zeros((njt,), tau.dtype) if jt is None else jt
@@ -228,7 +244,8 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
                    ref=ref, wrench=wrench, tau=tau, contact_force=obs.contact_force, body_pos=obs.body_pos,
                    joint_pos=obs.joint_pos, policy_obs=task.observe(obs), events=events,
                    aux=aux[0] if aux else {})
-        return carry.replace(executor_state=e_state, sensing_state=s_state, event_state=ev_state, tau_prev=tau), tau, jt, log
+        return (carry.replace(executor_state=e_state, sensing_state=s_state, event_state=ev_state, tau_prev=tau),
+                tau.reshape(-1), jt, log)
 
     def batch_tick(carry, obs, plan, t_plan, i, phys, hp):
         return jax.vmap(world_tick, in_axes=(0, 0, 0, None, 0, 0, None))(
@@ -243,7 +260,9 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
         ps = jax.tree_util.tree_map(_strong, hp["policy_state0"]) if states_batched else _broadcast(hp["policy_state0"], B)
         es = (jax.tree_util.tree_map(_strong, hp["executor_state0"]) if states_batched
               else _broadcast(hp["executor_state0"], B))
-        return _Carry(policy_state=ps, executor_state=es, sensing_state=_broadcast(sensing.init(hp["sensing"]), B),
+        s0 = sensing.init(hp["sensing"])
+        s0 = s0 if A == 1 else _broadcast(s0, A)
+        return _Carry(policy_state=ps, executor_state=es, sensing_state=_broadcast(s0, B),
                       event_state=_broadcast(task.events_init(), B), tau_prev=obs.robot.bias)
 
     def finish(log, obs, carry, status):

@@ -1,8 +1,10 @@
 """Data types shared by the simulation layer (robots, backends, sensing, tasks, rollout).
 
 Every array type is a ``flax.struct.dataclass`` written for ONE world; batched values carry a
-leading ``(B,)`` (and in logs ``(B, T)``) axis. Frames: "world" is the robot base frame (both
-robots are mounted at the world origin). Quaternions are wxyz. Units: m, rad, N, Nm, s.
+leading ``(B,)`` (and in logs ``(B, T)``) axis. Frames: "world" is the robot base frame (a single
+robot is mounted at the world origin; in a scene of ``A > 1`` arms every arm's state is in the world
+frame and ``SimObs.robot`` carries a leading ``(A,)`` arm axis). Quaternions are wxyz. Units: m, rad,
+N, Nm, s.
 
 Observation timing (both backends): ``SimObs`` is read after ``mj_forward`` at the current state
 with the previous control applied, so kinematics, mass matrix and bias are exact for ``q, qd``,
@@ -27,7 +29,7 @@ class SimObs:
     """Full (privileged) observation of one world, filled identically by both backends.
 
     Attributes:
-      robot: RobotState.
+      robot: RobotState; with ``A > 1`` arms (``Task.robot_infos``) every field has a leading ``(A,)``.
       body_pos: (nbody_tracked, 3) world positions of ``SensorSpec.tracked_bodies`` [m].
       body_quat: (nbody_tracked, 4) wxyz.
       body_vel: (nbody_tracked, 6) [linear at the body origin, angular], world frame.

@@ -11,8 +11,6 @@ the impedance law holds a safe torque on any non-finite input.
 """
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -78,29 +76,25 @@ def no_policy(ps, obs, key):
     return ps, ()
 
 
-@functools.lru_cache(maxsize=None)
-def controller(robot_info, control_dt: float, damping_ratio: float):
-    """Eq. 18 as the rollout's ``controller_fn``: Cartesian impedance on the screw error of eq. 19,
-    damping by ``damping_ratio`` on the task-space inertia, FR3-like torque-rate and torque limits,
-    null-space posture at ``robot_info.q_home`` (one function per setting, so rollouts share compiles)."""
-    ip = impedance.impedance_params(robot_info, control_dt=control_dt, damping_ratio=damping_ratio)
-
-    def ctrl(ref, state, tau_prev):
-        return impedance.impedance_torque(ip, state, ref, tau_prev, pose_error_fn=screw_impedance.screw_pose_error)
-    return ctrl, ip
+def screw_controller(ip, state, ref, tau_prev):
+    """Eq. 18 as the rollout's ``controller_fn``: the shared Cartesian impedance on the screw error
+    of eq. 19 (damping by ``ip.damping_ratio`` on the task-space inertia, FR3-like torque-rate and
+    torque limits, null-space posture ``ip.q_null``)."""
+    return impedance.impedance_torque(ip, state, ref, tau_prev, pose_error_fn=screw_impedance.screw_pose_error)
 
 
 def run(backend, task, physics, skill: Skill, x0, weights, k_w, *, key, duration_s: float, log_every: int,
         damping_ratio: float = 1.0, progress=None, log_qpos: bool = False) -> rollout.RolloutResult:
     """Closed-loop batch: world ``b`` runs the primitive from ``x0[b]`` at stiffness ``k_w[b]`` with
     feed-forward weights ``weights[b]`` (zeros: DQ-DMP). Returns the rollout result."""
-    ctrl, ip = controller(task.robot_info, float(task.control_dt), float(damping_ratio))
+    ip = impedance.impedance_params_per_arm(task.robot_infos, control_dt=float(task.control_dt),
+                                            damping_ratio=float(damping_ratio))
     if abs(skill.dt - task.control_dt) > 1e-12:
         raise ValueError(f"the skill integrates over dt = {skill.dt} s but {task.name} controls every {task.control_dt} s")
     B = x0.shape[0]
     es0 = init_states(skill, x0, weights, k_w)
     return rollout.rollout(backend, task, physics, no_policy, rollout.ParamFn(executor_step, skill), key=key,
-                           impedance_params=ip, controller_fn=ctrl, policy_state0=jnp.zeros((B,)),
+                           impedance_params=ip, controller_fn=screw_controller, policy_state0=jnp.zeros((B,)),
                            executor_state0=es0, states_batched=True, duration_s=duration_s,
                            log_every=log_every, progress=progress, log_qpos=log_qpos)
 

@@ -3,10 +3,10 @@
 Both backends gather the same "raw" per-world arrays (names of MjData fields, full model sizes) and
 ``build_obs`` turns them into a ``SimObs`` in JAX, so the two fill observations identically.
 
-Raw arrays (one world):
-  time (), qpos (nq,), qvel (nv,), jac (6, nv) TCP site Jacobian [lin; ang], M (nv, nv),
+Raw arrays (one world, ``A`` arms):
+  time (), qpos (nq,), qvel (nv,), jac (A, 6, nv) TCP site Jacobians [lin; ang], M (nv, nv),
   qfrc_bias, qfrc_gravcomp, qfrc_smooth, qfrc_constraint, qfrc_passive, qfrc_actuator (nv,),
-  tcp_pos (3,), tcp_mat (9,),
+  tcp_pos (A, 3), tcp_mat (A, 9),
   xpos (nbt, 3), xquat (nbt, 4), cvel (nbt, 6) [ang, lin] about com_root (nbt, 3),
   contact_force (npair,).
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -30,19 +31,19 @@ class Scene:
 
     Attributes:
       model: compiled ``mujoco.MjModel`` (nominal parameters).
-      robot: RobotInfo.  sensors: SensorSpec.
+      robots: RobotInfo per arm (``Task.robot_infos``).  sensors: SensorSpec.
       control_dt: control period [s];  substeps: physics steps per control tick.
     """
 
     model: mujoco.MjModel
-    robot: RobotInfo
+    robots: tuple[RobotInfo, ...]
     sensors: SensorSpec
     control_dt: float
     substeps: int
 
     @property
     def index(self) -> "SceneIndex":
-        return scene_index(self.model, self.robot, self.sensors)
+        return scene_index(self.model, self.robots, self.sensors)
 
 
 def scene_from_task(task, condition: str = "nominal") -> Scene:
@@ -52,18 +53,19 @@ def scene_from_task(task, condition: str = "nominal") -> Scene:
     if abs(model.opt.timestep - expect) > 1e-9:
         raise ValueError(f"task {task.name!r}: option.timestep {model.opt.timestep} != control_dt / "
                          f"physics_substeps = {expect}")
-    return Scene(model=model, robot=task.robot_info, sensors=task.sensors, control_dt=float(task.control_dt),
+    return Scene(model=model, robots=tuple(task.robot_infos), sensors=task.sensors, control_dt=float(task.control_dt),
                  substeps=int(task.physics_substeps))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class SceneIndex:
-    """Static integer indices into model arrays (numpy)."""
+    """Static integer indices into model arrays (numpy). With ``A`` arms of ``n`` joints each, the
+    arm arrays list arm 0's joints, then arm 1's (``(A n,)``, the order of a flattened command)."""
 
-    arm_qadr: np.ndarray      # (n,) qpos addresses of the robot joints
-    arm_dadr: np.ndarray      # (n,) dof addresses
-    arm_act: np.ndarray       # (n,) actuator ids (ctrl order = robot joint order)
-    tcp_site: int
+    arm_qadr: np.ndarray      # (A n,) qpos addresses of the robot joints
+    arm_dadr: np.ndarray      # (A n,) dof addresses
+    arm_act: np.ndarray       # (A n,) actuator ids (ctrl order = robot joint order)
+    tcp_sites: np.ndarray     # (A,) TCP site ids
     body_ids: np.ndarray      # (nbt,) tracked bodies
     body_root: np.ndarray     # (nbt,) their root body ids (for cvel's reference point)
     joint_qadr: np.ndarray    # (njt,) tracked joints
@@ -73,6 +75,10 @@ class SceneIndex:
     @property
     def npair(self) -> int:
         return self.pair_weight.shape[1]
+
+    @property
+    def n_arms(self) -> int:
+        return len(self.tcp_sites)
 
 
 def _id(model, obj, name, what):
@@ -92,11 +98,20 @@ def _geoms_of(model, name) -> list[int]:
     return [int(i) for i in np.nonzero(model.geom_bodyid == b)[0]]
 
 
-def scene_index(model: mujoco.MjModel, robot: RobotInfo, sensors: SensorSpec) -> SceneIndex:
-    """Resolve names in ``robot`` and ``sensors`` to indices; raises ValueError on unknown names."""
+def scene_index(model: mujoco.MjModel, robots: tuple[RobotInfo, ...], sensors: SensorSpec) -> SceneIndex:
+    """Resolve names in ``robots`` (one RobotInfo per arm) and ``sensors`` to indices; raises
+    ValueError on unknown names, on arms of different joint counts and on a joint two arms share."""
     J = mujoco.mjtObj
-    jids = [_id(model, J.mjOBJ_JOINT, n, "robot joint") for n in robot.joints]
-    aids = [_id(model, J.mjOBJ_ACTUATOR, n, "robot actuator") for n in robot.actuators]
+    if isinstance(robots, RobotInfo):
+        robots = (robots,)
+    if not robots or len({r.n for r in robots}) != 1:
+        raise ValueError(f"a scene needs arms of one joint count, got {[r.n for r in robots]}")
+    names = [n for r in robots for n in r.joints]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two arms share joint names: {sorted(n for n in set(names) if names.count(n) > 1)} "
+                         f"(add the second robot with a name prefix)")
+    jids = [_id(model, J.mjOBJ_JOINT, n, "robot joint") for n in names]
+    aids = [_id(model, J.mjOBJ_ACTUATOR, n, "robot actuator") for r in robots for n in r.actuators]
     bids = [_id(model, J.mjOBJ_BODY, n, "tracked body") for n in sensors.tracked_bodies]
     tj = [_id(model, J.mjOBJ_JOINT, n, "tracked joint") for n in sensors.tracked_joints]
     for n, j in zip(sensors.tracked_joints, tj):
@@ -111,23 +126,28 @@ def scene_index(model: mujoco.MjModel, robot: RobotInfo, sensors: SensorSpec) ->
                 W[gb * ng + ga, k] = 1.0
     i32 = lambda x: np.asarray(x, np.int32).reshape(-1)
     return SceneIndex(arm_qadr=i32(model.jnt_qposadr[jids]), arm_dadr=i32(model.jnt_dofadr[jids]),
-                      arm_act=i32(aids), tcp_site=_id(model, J.mjOBJ_SITE, robot.tcp_site, "tcp site"),
+                      arm_act=i32(aids), tcp_sites=i32([_id(model, J.mjOBJ_SITE, r.tcp_site, "tcp site") for r in robots]),
                       body_ids=i32(bids), body_root=i32(model.body_rootid[bids] if bids else []),
                       joint_qadr=i32(model.jnt_qposadr[tj] if tj else []),
                       joint_dadr=i32(model.jnt_dofadr[tj] if tj else []), pair_weight=W)
 
 
 def build_obs(raw: dict, idx: SceneIndex) -> SimObs:
-    """Raw arrays of ONE world (see module docstring) -> SimObs (vmap for a batch)."""
-    a = idx.arm_dadr
-    qd = raw["qvel"][a]
-    jac = raw["jac"][:, a]
-    robot = RobotState(
-        q=raw["qpos"][idx.arm_qadr], qd=qd,
-        tcp_pos=raw["tcp_pos"], tcp_quat=quaternion.from_matrix(raw["tcp_mat"].reshape(3, 3)),
-        tcp_vel=jac @ qd, jac=jac, mass=raw["M"][a][:, a],
-        bias=(raw["qfrc_bias"] - raw["qfrc_gravcomp"])[a],
-        tau_ext=external_torque(raw)[a])
+    """Raw arrays of ONE world (see module docstring) -> SimObs (vmap for a batch). Each arm's
+    RobotState holds its own joints only (its diagonal block of ``M``); with one arm the arm axis
+    is dropped."""
+    A = idx.n_arms
+    qadr, dadr = idx.arm_qadr.reshape(A, -1), idx.arm_dadr.reshape(A, -1)
+    bias, tau_ext = raw["qfrc_bias"] - raw["qfrc_gravcomp"], external_torque(raw)
+
+    def arm(i):
+        a = dadr[i]
+        qd, jac = raw["qvel"][a], raw["jac"][i][:, a]
+        return RobotState(q=raw["qpos"][qadr[i]], qd=qd, tcp_pos=raw["tcp_pos"][i],
+                          tcp_quat=quaternion.from_matrix(raw["tcp_mat"][i].reshape(3, 3)), tcp_vel=jac @ qd,
+                          jac=jac, mass=raw["M"][a][:, a], bias=bias[a], tau_ext=tau_ext[a])
+
+    robot = arm(0) if A == 1 else jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[arm(i) for i in range(A)])
     cvel = raw["cvel"]
     ang, lin = cvel[:, :3], cvel[:, 3:]
     lin_origin = lin + jnp.cross(ang, raw["xpos"] - raw["com_root"])

@@ -250,13 +250,17 @@ class MjxBackend:
         """Raw arrays of ONE world (see backends.common)."""
         idx, m = self.index, self.model
         mm = self._m(var)
-        site = idx.tcp_site
-        jacp, jacr = mjx.jac(mm, d, d.site_xpos[site], int(m.site_bodyid[site]))
-        raw = dict(time=d.time, qpos=d.qpos, qvel=d.qvel, jac=jnp.concatenate([jacp.T, jacr.T], 0),
+        sites = idx.tcp_sites
+
+        def jac(site):
+            jacp, jacr = mjx.jac(mm, d, d.site_xpos[site], int(m.site_bodyid[site]))
+            return jnp.concatenate([jacp.T, jacr.T], 0)
+
+        raw = dict(time=d.time, qpos=d.qpos, qvel=d.qvel, jac=jnp.stack([jac(int(s)) for s in sites]),
                    M=mjx.full_m(mm, d), qfrc_bias=d.qfrc_bias, qfrc_gravcomp=d.qfrc_gravcomp,
                    qfrc_smooth=d.qfrc_smooth, qfrc_constraint=d.qfrc_constraint, qfrc_passive=d.qfrc_passive,
-                   qfrc_actuator=d.qfrc_actuator, tcp_pos=d.site_xpos[site],
-                   tcp_mat=d.site_xmat[site].reshape(9), xpos=d.xpos[idx.body_ids], xquat=d.xquat[idx.body_ids],
+                   qfrc_actuator=d.qfrc_actuator, tcp_pos=d.site_xpos[sites],
+                   tcp_mat=d.site_xmat[sites].reshape(len(sites), 9), xpos=d.xpos[idx.body_ids], xquat=d.xquat[idx.body_ids],
                    cvel=d.cvel[idx.body_ids], com_root=d.subtree_com[idx.body_root])
         raw["contact_force"] = self._pair_forces(d)
         return raw

@@ -107,11 +107,11 @@ class MujocoBackend:
         self.n_threads = max(1, int(n_threads or os.cpu_count() or 1))
         self.parallel = parallel if self.n_threads > 1 else "thread"
         idx = self.index
-        self._loop = mw.LoopIndex(tcp_site=int(idx.tcp_site), body_ids=idx.body_ids, body_root=idx.body_root,
+        self._loop = mw.LoopIndex(tcp_sites=tuple(int(i) for i in idx.tcp_sites), body_ids=idx.body_ids, body_root=idx.body_root,
                                   pair_weight=idx.pair_weight,
                                   elliptic=self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC,
                                   max_qvel=self.max_qvel)
-        self._layout, self._width = mw.raw_layout(mw.raw_shapes(self.model, len(idx.body_ids), idx.npair))
+        self._layout, self._width = mw.raw_layout(mw.raw_shapes(self.model, len(idx.body_ids), idx.npair, idx.n_arms))
         self._touched: tuple = ()      # model fields overridden at the last reset (restored next)
         self._generation = 0
         self._pool = self._md = self._procs = None
@@ -171,7 +171,7 @@ class MujocoBackend:
         """Advance every live world one control tick (``substeps`` physics steps), in place.
 
         Args:
-          ctrl: (B, n_robot) robot actuator commands (torques/forces), held over the substeps.
+          ctrl: (B, A n) robot actuator commands (arm by arm) (torques/forces), held over the substeps.
           joint_torque: optional (B, njoint_tracked) torques on the tracked joints (``qfrc_applied``).
         """
         full, qfrc = worlds.views["ctrl"], worlds.views["qfrc"]

@@ -37,7 +37,7 @@ FRC = ("qfrc_bias", "qfrc_gravcomp", "qfrc_smooth", "qfrc_constraint", "qfrc_pas
 class LoopIndex:
     """Static scene facts the step loop needs (picklable, sent once to each worker process)."""
 
-    tcp_site: int
+    tcp_sites: tuple          # (A,) TCP site ids, one per arm
     body_ids: np.ndarray      # (nbt,) tracked bodies
     body_root: np.ndarray     # (nbt,) their root bodies
     pair_weight: np.ndarray   # (ngeom * ngeom, npair)
@@ -53,11 +53,11 @@ def normal_force_rows(cone_elliptic: bool, dim) -> np.ndarray:
     return np.where(cone_elliptic | (dim == 1), 1, 2 * (dim - 1))
 
 
-def raw_shapes(model: mujoco.MjModel, nbt: int, npair: int) -> dict:
+def raw_shapes(model: mujoco.MjModel, nbt: int, npair: int, n_arms: int = 1) -> dict:
     """Per-world shapes of the raw observation buffers, in their order in ``flat``."""
-    nv = model.nv
-    return dict(time=(), qpos=(model.nq,), qvel=(nv,), jac=(6, nv), M=(nv, nv), frc=(len(FRC), nv),
-                tcp_pos=(3,), tcp_mat=(9,), xpos=(nbt, 3), xquat=(nbt, 4), cvel=(nbt, 6),
+    nv, A = model.nv, n_arms
+    return dict(time=(), qpos=(model.nq,), qvel=(nv,), jac=(A, 6, nv), M=(nv, nv), frc=(len(FRC), nv),
+                tcp_pos=(A, 3), tcp_mat=(A, 9), xpos=(nbt, 3), xquat=(nbt, 4), cvel=(nbt, 6),
                 com_root=(nbt, 3), contact_force=(npair,))
 
 
@@ -124,7 +124,7 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
     failed, reason = views["failed"], views["reason"]
     varying = [(k[len("varying/"):], v) for k, v in views.items() if k.startswith("varying/")]
     jac, M, frc, tcp_pos, tcp_mat = raw["jac"], raw["M"], raw["frc"], raw["tcp_pos"], raw["tcp_mat"]
-    site, bids, roots = li.tcp_site, li.body_ids, li.body_root
+    sites, bids, roots = list(li.tcp_sites), li.body_ids, li.body_root
     track = len(bids) > 0
     npair = li.pair_weight.shape[1]
     dt = m.opt.timestep
@@ -162,12 +162,13 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
         s_warm[i] = d.qacc_warmstart
         if has_act:
             s_act[i] = d.act
-        mujoco.mj_jacSite(m, d, jac[i, :3], jac[i, 3:], site)
+        for a, site in enumerate(sites):   # (list indexing below: one row per arm)
+            mujoco.mj_jacSite(m, d, jac[i, a, :3], jac[i, a, 3:], site)
         mujoco.mj_fullM(m, d, M[i])
         frc[i] = (d.qfrc_bias, d.qfrc_gravcomp, d.qfrc_smooth, d.qfrc_constraint, d.qfrc_passive,
                   d.qfrc_actuator)
-        tcp_pos[i] = d.site_xpos[site]
-        tcp_mat[i] = d.site_xmat[site]
+        tcp_pos[i] = d.site_xpos[sites]
+        tcp_mat[i] = d.site_xmat[sites]
         if track:
             raw["xpos"][i] = d.xpos[bids]
             raw["xquat"][i] = d.xquat[bids]

@@ -59,6 +59,8 @@ for _spec in (
              "press a LEGO brick onto its studs"),
     TaskSpec("shoe", "dq_cmp", "shoe:ShoeSole", "ShoeExpert", "strong_adhesion", "motion",
              "peel a glued shoe sole off with the FR3 holding its tab"),
+    TaskSpec("foam", "dq_cmp", "foam:FoamInBox", "FoamExpert", "stiff_foam", "motion",
+             "two FR3s bend a stiff foam strip into a U and lower it into a box"),
 ):
     TASKS.register(_spec)
 

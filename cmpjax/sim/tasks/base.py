@@ -52,6 +52,14 @@ class Task:
         """Names/limits of the robot in this scene (default: ``robots.robot_info(self.robot)``)."""
         return robots.robot_info(self.robot)
 
+    @property
+    def robot_infos(self) -> tuple[robots.RobotInfo, ...]:
+        """Every arm of the scene, in the order of the arm axis of ``SimObs.robot`` and of the
+        commands (default: the one ``robot_info``). A bimanual task lists two; with ``A > 1`` arms
+        the rollout runs the sensing filter and the controller per arm, and the executor returns an
+        ``ImpedanceRef`` with a leading ``(A,)``."""
+        return (self.robot_info,)
+
     def build_spec(self, condition: str = "nominal") -> mujoco.MjSpec:
         """Scene incl. the robot (``robots.add_tool``/``robots.add_fr3``) and the task objects.
 

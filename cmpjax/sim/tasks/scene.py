@@ -1,4 +1,4 @@
-"""Scene-building helpers shared by the GIPD task scenes (MjSpec, static)."""
+"""Scene-building helpers shared by the task scenes (MjSpec, static)."""
 from __future__ import annotations
 
 import copy
@@ -16,6 +16,25 @@ def new_spec(timestep: float) -> mujoco.MjSpec:
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     return spec
 
+
+def weld_data_at(model: mujoco.MjModel, qpos, welds: tuple[str, ...]) -> np.ndarray:
+    """(neq, neqdata) ``eq_data`` with each named body-to-body weld holding its second body where it
+    lies relative to its first at the configuration ``qpos (nq,)`` (weld data: anchor 0, relpose =
+    body 2 in body 1's frame, torque scale 1), for a per-world grasp that holds a part as it lies."""
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(model, d)
+    data = np.array(model.eq_data)
+    for name in welds:
+        e = model.equality(name).id
+        b1, b2 = model.eq_obj1id[e], model.eq_obj2id[e]
+        q1_inv = d.xquat[b1] * np.array([1, -1, -1, -1])
+        pos, quat = np.zeros(3), np.zeros(4)
+        mujoco.mju_rotVecQuat(pos, d.xpos[b2] - d.xpos[b1], q1_inv)
+        mujoco.mju_mulQuat(quat, q1_inv, d.xquat[b2])
+        data[e, :] = 0.0
+        data[e, 3:6], data[e, 6:10], data[e, 10] = pos, quat, 1.0
+    return data
 
 
 def resolve_condition(condition: str, conditions: tuple[str, ...], aliases: dict[str, str]) -> str:

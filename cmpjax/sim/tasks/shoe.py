@@ -47,7 +47,7 @@ import numpy as np
 from cmpjax.geometry import quaternion
 from cmpjax.sim import robots
 from cmpjax.sim.tasks.base import Task
-from cmpjax.sim.tasks.scene import new_spec, resolve_condition
+from cmpjax.sim.tasks.scene import new_spec, resolve_condition, weld_data_at
 from cmpjax.sim.types import Events, PhysicsParams, SensorSpec, SimObs
 
 # Geometry [m] (reconstruction: a shoe of about the paper's size on a platform).
@@ -185,24 +185,6 @@ class ShoeSole(Task):
         p, q = tab_grasp_pose()
         return robots.solve_ik(self.model("nominal"), robots.fr3_info(tool="flat"), p, q, q0=FR3_IK_SEED)
 
-    def _eq_data(self, m: mujoco.MjModel, q_arm) -> np.ndarray:
-        """(neq, neqdata) model ``eq_data`` with the grasp weld holding the tab where it lies when
-        the arm is at ``q_arm (7,)`` (weld data: anchor 0, relpose = tab in the tool frame)."""
-        d = mujoco.MjData(m)
-        adr = [m.jnt_qposadr[m.joint(j).id] for j in robots.FR3_JOINTS]
-        d.qpos[adr] = q_arm
-        mujoco.mj_kinematics(m, d)
-        t, s = m.body("fr3_tool").id, m.body("sole0").id
-        qt_inv = d.xquat[t] * np.array([1, -1, -1, -1])
-        pos, quat = np.zeros(3), np.zeros(4)
-        mujoco.mju_rotVecQuat(pos, d.xpos[s] - d.xpos[t], qt_inv)
-        mujoco.mju_mulQuat(quat, qt_inv, d.xquat[s])
-        data = np.array(m.eq_data)
-        e = m.equality("grasp").id
-        data[e, :] = 0.0
-        data[e, 3:6], data[e, 6:10], data[e, 10] = pos, quat, 1.0
-        return data
-
     def nominal_start(self) -> tuple[np.ndarray, np.ndarray]:
         """The demonstration's start: the nominal grasp pose ``(pos (3,), quat (4,))``."""
         return tab_grasp_pose()
@@ -234,9 +216,8 @@ class ShoeSole(Task):
         eq = np.zeros((n,) + m.eq_data.shape)
         q_seed = self.grasp_q()
         for i in range(n):
-            q = robots.solve_ik(m, info, pos[i], quat[i], q0=q_seed)
-            qpos[i, adr] = q
-            eq[i] = self._eq_data(m, q)
+            qpos[i, adr] = robots.solve_ik(m, info, pos[i], quat[i], q0=q_seed)
+            eq[i] = weld_data_at(m, qpos[i], ("grasp",))
         f = jnp.float32
         return PhysicsParams(qpos0=jnp.asarray(qpos, f), qvel0=jnp.zeros((n, m.nv), f),
                              model={"eq_data": jnp.asarray(eq, f)},
