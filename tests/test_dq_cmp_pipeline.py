@@ -68,7 +68,8 @@ def test_learning_path_is_consistent(run_dir):
     assert np.abs(w - rec["weights"]).max() < 0.25 * scale               # GP near-interpolates its training set
     rbf = dq_dmp.DQDMPConfig(n_basis=int(model["n_basis"])).rbf
     t = np.arange(rec["wrench"].shape[1]) * float(rec["log_dt"])
-    fit = np.asarray(wrench_primitive.evaluate(rbf, jnp.asarray(rec["weights"]), jnp.asarray(t), dmp["tau"]))
+    # weights (J, A, 6, N), wrench (J, T, A, 6): one arm here
+    fit = np.moveaxis(np.asarray(wrench_primitive.evaluate(rbf, jnp.asarray(rec["weights"]), jnp.asarray(t), dmp["tau"][0])), 1, 2)
     err = np.sqrt(np.mean((fit[..., :3] - rec["wrench"][..., :3]) ** 2))
     assert err < 0.2 * np.abs(rec["wrench"][..., :3]).max()
     g = json.loads((run_dir / "metrics.json").read_text())["generalization"]

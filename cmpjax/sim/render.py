@@ -59,19 +59,24 @@ def render_frames(model: mujoco.MjModel, qpos, *, tcp_pos=None, stiffness=None, 
     """RGB frames ``(H, W, 3) uint8`` of the scene at positions ``qpos (T, nq)``.
 
     Args:
-      tcp_pos: ``(T, 3)`` TCP positions [m]: where the overlays sit and what the camera looks at.
-      stiffness: ``(T, 3, 3)`` commanded translational stiffness [N/m]: an ellipsoid with semi-axes
-        along its eigenvectors, ``0.06 m * k_i / k_scale`` (``k_scale``: the trial's largest eigenvalue).
-      force: ``(T, 3)`` sensed force on the robot [N]: an arrow from the TCP, ``f_scale`` m per N.
+      tcp_pos: ``(T, 3)`` TCP positions [m] (or ``(T, A, 3)``, one per arm): where the overlays
+        sit and what the camera looks at.
+      stiffness: ``(T, 3, 3)`` (or ``(T, A, 3, 3)``) commanded translational stiffness [N/m]: an
+        ellipsoid with semi-axes along its eigenvectors, ``0.06 m * k_i / k_scale`` (``k_scale``: the
+        trial's largest eigenvalue).
+      force: ``(T, 3)`` (or ``(T, A, 3)``) sensed force on the robot [N]: an arrow from the TCP,
+        ``f_scale`` m per N.
     """
     qpos = np.asarray(qpos, np.float64)
+    arms = lambda x, tail: None if x is None else np.asarray(x, float).reshape((qpos.shape[0], -1) + tail)
+    tcp_pos, stiffness, force = arms(tcp_pos, (3,)), arms(stiffness, (3, 3)), arms(force, (3,))
     d = mujoco.MjData(model)
     r = mujoco.Renderer(model, height, width)
     cam = mujoco.MjvCamera()
     cam.azimuth, cam.elevation, cam.distance = azimuth, elevation, distance
-    look = np.asarray(tcp_pos, float).mean(0) if tcp_pos is not None else None
+    look = tcp_pos.reshape(-1, 3).mean(0) if tcp_pos is not None else None
     if stiffness is not None and k_scale is None:
-        k_scale = float(np.max(np.linalg.eigvalsh(np.asarray(stiffness, float)))) or 1.0
+        k_scale = float(np.max(np.linalg.eigvalsh(stiffness))) or 1.0
     frames = []
     try:
         for t in range(qpos.shape[0]):
@@ -80,16 +85,17 @@ def render_frames(model: mujoco.MjModel, qpos, *, tcp_pos=None, stiffness=None, 
             if look is not None:
                 cam.lookat[:] = look
             r.update_scene(d, camera=cam)
-            if tcp_pos is not None and stiffness is not None:
-                w, V = np.linalg.eigh(np.asarray(stiffness[t], float))
-                V = V * np.sign(np.linalg.det(V))
-                _add_geom(r.scene, type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=0.06 * np.maximum(w, 0) / k_scale + 1e-3,
-                          pos=tcp_pos[t], mat=V, rgba=[0.2, 0.5, 1.0, 0.35])
-            if tcp_pos is not None and force is not None:
-                g = _add_geom(r.scene, type=mujoco.mjtGeom.mjGEOM_ARROW, rgba=[1.0, 0.2, 0.1, 1.0])
-                if g is not None:
-                    tip = np.asarray(tcp_pos[t], float) + f_scale * np.asarray(force[t], float)
-                    mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_ARROW, 0.006, np.asarray(tcp_pos[t], float), tip)
+            for a in range(0 if tcp_pos is None else tcp_pos.shape[1]):
+                if stiffness is not None:
+                    w, V = np.linalg.eigh(stiffness[t, a])
+                    V = V * np.sign(np.linalg.det(V))
+                    _add_geom(r.scene, type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=0.06 * np.maximum(w, 0) / k_scale + 1e-3,
+                              pos=tcp_pos[t, a], mat=V, rgba=[0.2, 0.5, 1.0, 0.35])
+                if force is not None:
+                    g = _add_geom(r.scene, type=mujoco.mjtGeom.mjGEOM_ARROW, rgba=[1.0, 0.2, 0.1, 1.0])
+                    if g is not None:
+                        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_ARROW, 0.006, tcp_pos[t, a],
+                                             tcp_pos[t, a] + f_scale * force[t, a])
             frames.append(r.render().copy())
     finally:
         r.close()

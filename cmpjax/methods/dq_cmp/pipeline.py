@@ -14,6 +14,10 @@
 
 The training and evaluation start poses are disjoint draws (named keys of ``seed``), and every
 method and stiffness meets the same evaluation poses (a paired comparison).
+
+Arms: every pose, wrench and weight array of the run carries an arm axis after its sample axes
+(``A = 1`` for the shoe, 2 for the bimanual foam: start poses ``(B, A, 3)``, logs ``(B, T, A, 6)``,
+weights ``(B, A, 6, N)``); each arm has its own DQ-DMP, wrench primitives and GP.
 """
 from __future__ import annotations
 
@@ -49,6 +53,7 @@ class Context:
         self.cfg, self.run_dir, self.log = cfg, run_dir, log
         self.spec = TASKS.get(cfg.task)
         self.task = get_task(cfg.task)
+        self.arms = len(self.task.robot_infos)
         self.data_dir = os.path.join(run_dir, "data")
         os.makedirs(self.data_dir, exist_ok=True)
         self.key = jax.random.PRNGKey(cfg.seed)
@@ -72,9 +77,32 @@ class Context:
             self._backends[condition] = backends.make_backend(self.backend_kind, self.task, condition, **kw)
         return self._backends[condition]
 
+    def with_arms(self, a, axis: int):
+        """``a`` with the arm axis at ``axis`` (inserted for a one-arm task, whose arrays lack it)."""
+        a = np.asarray(a)
+        return np.expand_dims(a, axis) if self.arms == 1 else a
+
+    def start_poses(self, name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` start poses ``(pos (n, A, 3), quat (n, A, 4))`` drawn with the key named ``name``."""
+        pos, quat = self.task.start_poses(self.key_for(name), n)
+        return self.with_arms(pos, 1).copy(), self.with_arms(quat, 1).copy()
+
+    def nominal_start(self) -> tuple[np.ndarray, np.ndarray]:
+        """The demonstration's start ``(pos (A, 3), quat (A, 4))``."""
+        pos, quat = self.task.nominal_start()
+        return self.with_arms(pos, 0), self.with_arms(quat, 0)
+
+    def arm_logs(self, res) -> dict:
+        """The rollout's robot logs with the arm axis: ``tcp_pos (B, T, A, 3)``, ``tcp_quat``,
+        ``ref_pos``, ``ref_quat``, ``K_pos (B, T, A, 3, 3)``, ``wrench (B, T, A, 6)``, ``ff``."""
+        lg = res.log
+        return {k: self.with_arms(v, 2) for k, v in (
+            ("tcp_pos", lg.tcp_pos), ("tcp_quat", lg.tcp_quat), ("ref_pos", lg.ref.pos), ("ref_quat", lg.ref.quat),
+            ("K_pos", lg.ref.K_pos), ("wrench", lg.wrench), ("ff", lg.ref.wrench_ff))}
+
     @property
     def skill(self) -> ex.Skill:
-        """The DQ-DMP of the ``dmp`` stage."""
+        """The DQ-DMPs (one per arm) of the ``dmp`` stage."""
         if self._skill is None:
             d = load_npz(self.path("dmp.npz"))
             self._skill = ex.Skill(self.dmp_config, dq_dmp.DQDMPParams(
@@ -82,10 +110,15 @@ class Context:
                 dt=float(self.task.control_dt), feed_twist=self.cfg.eval.feed_twist)
         return self._skill
 
+    @property
+    def demo_tau(self) -> float:
+        """The DQ-DMPs' temporal scaling [s]: the demonstration's duration, one for every arm."""
+        return float(self.skill.params.tau[0])
+
     def eval_poses(self, condition: str) -> tuple[np.ndarray, np.ndarray]:
         """The ``eval.poses`` held-out start poses of ``condition`` (shared by every cell and the
         generalization study; a draw disjoint from the training poses')."""
-        return self.task.start_poses(self.key_for(f"eval_poses_{condition}"), self.cfg.eval.poses)
+        return self.start_poses(f"eval_poses_{condition}", self.cfg.eval.poses)
 
     def log_every(self, rate_hz: float) -> int:
         """Control ticks per logged frame for about ``rate_hz`` (a divisor of the policy period)."""
@@ -94,10 +127,12 @@ class Context:
         return max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= want)
 
     def run(self, label: str, condition: str, pos, quat, k_w, weights, rate_hz: float, log_qpos: bool = False) -> tuple:
-        """Closed loop of the skill from start poses ``pos (B, 3)``, ``quat (B, 4)``; returns
-        ``(RolloutResult, physics, log_dt, wall_s)`` and logs the batch's wall time."""
+        """Closed loop of the skill from start poses ``pos (B, A, 3)``, ``quat (B, A, 4)`` with
+        feed-forward ``weights (B, A, 6, N)``; returns ``(RolloutResult, physics, log_dt, wall_s)``
+        and logs the batch's wall time."""
         t0 = time.time()
-        phys = self.task.physics_at(pos, quat, condition)
+        one = (lambda a: a[:, 0]) if self.arms == 1 else (lambda a: a)
+        phys = self.task.physics_at(one(pos), one(quat), condition)
         every = self.log_every(rate_hz)
         B = len(pos)
         steps = rollout.policy_steps(self.task, self.duration_s)
@@ -112,73 +147,69 @@ class Context:
         return res, phys, every * self.task.control_dt, wall
 
 
-def outcomes(task, res, phys) -> tuple[np.ndarray, list[str], np.ndarray]:
-    """Per world: success (bool), outcome name, peak force on the shoe [N] (task docstring)."""
-    peak = np.asarray(task.peak_shoe_force(res.event_state, phys.extra["glue_k"]))
-    released = np.asarray(task.released(res.event_state)).all(-1)
-    failed, reason = np.asarray(res.failed), np.asarray(res.reason)
-    over = peak > task.shoe_force_limit
-    names = [REASON_NAMES[int(r)] if f else "shoe_overload" if o else "success" if ok else "not_detached"
-             for f, r, o, ok in zip(failed, reason, over, released)]
-    return np.array([n == "success" for n in names]), names, peak
-
-
 # ------------------------------------------------------------------------------------------------
 # Stages
 # ------------------------------------------------------------------------------------------------
 def stage_demo(ctx: Context) -> dict:
     """The scripted demonstration from the nominal grasp, recorded at ``demo.rate_hz``."""
     task = ctx.task
-    pos, quat = (a[None] for a in task.nominal_start())
-    phys = task.physics_at(pos, quat, "nominal")
+    pos, quat = task.nominal_start()
+    phys = task.physics_at(pos[None], quat[None], "nominal")
     res = experts.run(task, "nominal", phys, experts.get_expert(task), backend=ctx.backend("nominal"),
                       duration_s=ctx.duration_s)
     every = max(1, int(round(1.0 / (ctx.cfg.demo.rate_hz * task.control_dt))))
-    log = res.log
-    p, q, w = (np.asarray(a[0, ::every]) for a in (log.tcp_pos, log.tcp_quat, log.wrench))
+    lg = ctx.arm_logs(res)
+    p, q, w = (lg[k][0, ::every] for k in ("tcp_pos", "tcp_quat", "wrench"))
     dt = every * task.control_dt
-    speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) / dt
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=-1).max(-1) / dt     # the fastest arm
     end = int(np.nonzero(speed > SPEED_EPS)[0].max()) + 2 if (speed > SPEED_EPS).any() else len(p)
     ok = bool(np.asarray(res.success)[0])
     atomic_savez(ctx.path("demo.npz"), pos=p[:end], quat=q[:end], wrench=w[:end], dt=dt, success=ok)
     if not ok:
-        ctx.log("  [demo] warning: the scripted demonstration did not detach the sole")
+        ctx.log("  [demo] warning: the scripted demonstration did not succeed")
     return {"samples": end, "rate_hz": 1.0 / dt, "duration_s": (end - 1) * dt, "success": ok}
 
 
 def stage_dmp(ctx: Context) -> dict:
-    """DQ-DMP from the demonstration (pre-filtered); its reproduction from the demonstrated start."""
+    """One DQ-DMP per arm from the demonstration (pre-filtered); its reproduction from the
+    demonstrated start (the worst arm's RMSE)."""
     d = load_npz(ctx.path("demo.npz"))
-    x = dq.from_pose(jnp.asarray(d["pos"]), jnp.asarray(d["quat"]))
+    x = dq.from_pose(jnp.asarray(d["pos"]), jnp.asarray(d["quat"]))       # (T, A, 8)
     dt = float(d["dt"])
-    params = dq_dmp.fit(ctx.dmp_config, x, dt)
-    filt = dq_dmp.filter_demo(ctx.dmp_config, x, dt)
-    rep = dq_dmp.rollout(ctx.dmp_config, params, x[0], x.shape[0] - 1, dt)
-    total, trans, rot = ex.screw_rmse(*dq.to_pose(rep), *dq.to_pose(filt))
-    atomic_savez(ctx.path("dmp.npz"), weights=np.asarray(params.weights), goal=np.asarray(params.goal),
-                 tau=np.asarray(params.tau), filtered=np.asarray(filt), reproduced=np.asarray(rep), dt=dt)
+    params, filt, rep = [], [], []
+    for a in range(ctx.arms):
+        params.append(dq_dmp.fit(ctx.dmp_config, x[:, a], dt))
+        filt.append(dq_dmp.filter_demo(ctx.dmp_config, x[:, a], dt))
+        rep.append(dq_dmp.rollout(ctx.dmp_config, params[-1], x[0, a], x.shape[0] - 1, dt))
+    stack = lambda k: np.stack([np.asarray(getattr(p, k)) for p in params])
+    filt, rep = np.stack(filt, 1), np.stack(rep, 1)
+    _, trans, rot = ex.screw_rmse(*dq.to_pose(jnp.moveaxis(rep, 1, 0)), *dq.to_pose(jnp.moveaxis(filt, 1, 0)))
+    atomic_savez(ctx.path("dmp.npz"), weights=stack("weights"), goal=stack("goal"), tau=stack("tau"),
+                 filtered=filt, reproduced=rep, dt=dt)
     ctx._skill = None
-    return {"tau_s": float(params.tau), "reproduction_rmse_mm": 1e3 * float(trans),
-            "reproduction_rmse_deg": float(np.degrees(rot))}
+    return {"tau_s": float(stack("tau").max()), "reproduction_rmse_mm": 1e3 * float(np.max(trans)),
+            "reproduction_rmse_deg": float(np.degrees(np.max(rot)))}
 
 
-def fit_primitives(ctx: Context, res, log_dt: float) -> np.ndarray:
-    """Wrench-primitive weights ``(B, 6, N)`` of the sensed wrenches of a rollout (eq. 11)."""
-    w = jnp.asarray(res.log.wrench)
-    return np.asarray(wrench_primitive.fit(ctx.dmp_config.rbf, w, log_dt, tau=ctx.skill.params.tau))
+def fit_primitives(ctx: Context, wrench, log_dt: float) -> np.ndarray:
+    """Wrench-primitive weights ``(B, A, 6, N)`` of sensed wrenches ``(B, T, A, 6)`` (eq. 11), on the
+    DQ-DMPs' phase (every arm's DQ-DMP has the one demonstration's duration as its ``tau``)."""
+    w = jnp.moveaxis(jnp.asarray(wrench), 2, 1)                              # (B, A, T, 6)
+    return np.asarray(wrench_primitive.fit(ctx.dmp_config.rbf, w, log_dt, tau=ctx.demo_tau))
 
 
 def stage_record(ctx: Context) -> dict:
     """Stiff replays of the skill from the training start poses (pose 0: the demonstration's)."""
     n = ctx.cfg.record.train_poses
-    pos, quat = ctx.task.start_poses(ctx.key_for("train_poses"), n)
-    pos[0], quat[0] = ctx.task.nominal_start()
+    pos, quat = ctx.start_poses("train_poses", n)
+    pos[0], quat[0] = ctx.nominal_start()
     N = ctx.dmp_config.n_basis
     res, phys, log_dt, _ = ctx.run("record", "nominal", pos, quat, np.full(n, ctx.cfg.record.k_w),
-                                   np.zeros((n, 6, N)), ctx.cfg.record.rate_hz)
-    ok, names, peak = outcomes(ctx.task, res, phys)
-    weights = fit_primitives(ctx, res, log_dt)
-    atomic_savez(ctx.path("record.npz"), pos=pos, quat=quat, weights=weights, wrench=np.asarray(res.log.wrench),
+                                   np.zeros((n, ctx.arms, 6, N)), ctx.cfg.record.rate_hz)
+    ok, names, peak = ctx.task.trial_outcomes(res, phys)
+    wrench = ctx.arm_logs(res)["wrench"]
+    weights = fit_primitives(ctx, wrench, log_dt)
+    atomic_savez(ctx.path("record.npz"), pos=pos, quat=quat, weights=weights, wrench=wrench,
                  log_dt=log_dt, success=ok, peak=peak)
     return {"poses": n, "success": int(ok.sum()), "outcomes": hresults.count(names),
             "peak_force_n": float(peak.max())}
@@ -191,20 +222,18 @@ def stage_eval(ctx: Context, condition: str, models: dict) -> dict:
     pos, quat = ctx.eval_poses(condition)
     x0 = dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))
     cells = [(m, k) for m in methods for k in ks]
-    W = np.concatenate([np.repeat(METHODS.get(m).load_impl().feed_forward(models[m], x0)[None], len(ks), 0).reshape(-1, 6, ctx.dmp_config.n_basis)
-                        for m in methods])
+    W = np.concatenate([np.repeat(METHODS.get(m).load_impl().feed_forward(models[m], x0)[None], len(ks), 0)
+                        .reshape((-1, ctx.arms, 6, ctx.dmp_config.n_basis)) for m in methods])
     tile = lambda a: np.tile(a, (len(cells),) + (1,) * (a.ndim - 1))
     k_w = np.repeat(np.array([k for _, k in cells]), P)
     res, phys, log_dt, wall = ctx.run(f"eval_{condition}", condition, tile(pos), tile(quat), k_w, W, cfg.log_hz)
-    ok, names, peak = outcomes(ctx.task, res, phys)
-    lg = res.log
-    total, trans, rot = (np.asarray(a) for a in ex.screw_rmse(lg.tcp_pos, lg.tcp_quat, lg.ref.pos, lg.ref.quat))
+    ok, names, peak = ctx.task.trial_outcomes(res, phys)
+    lg = ctx.arm_logs(res)
+    total, trans, rot = arm_rmse(lg)
     atomic_savez(ctx.path(f"eval_{condition}.npz"), method=np.repeat([m for m, _ in cells], P), k_w=k_w,
                  pose=np.tile(np.arange(P), len(cells)), start_pos=tile(pos), start_quat=tile(quat), success=ok,
-                 outcome=np.array(names), peak=peak, rmse=total, rmse_trans=trans, rmse_rot=rot,
-                 tcp_pos=np.asarray(lg.tcp_pos), tcp_quat=np.asarray(lg.tcp_quat), ref_pos=np.asarray(lg.ref.pos),
-                 ref_quat=np.asarray(lg.ref.quat), wrench=np.asarray(lg.wrench), ff=np.asarray(lg.ref.wrench_ff),
-                 log_dt=log_dt)
+                 outcome=np.array(names), peak=peak, rmse=total, rmse_trans=trans, rmse_rot=rot, log_dt=log_dt,
+                 **{k: v for k, v in lg.items() if k != "K_pos"})
     out: dict = {"trials_per_s": len(k_w) / wall, "cells": {}}
     for i, (m, k) in enumerate(cells):
         s = slice(i * P, (i + 1) * P)
@@ -213,6 +242,14 @@ def stage_eval(ctx: Context, condition: str, models: dict) -> dict:
                     rmse_rot_deg=_mean_ci(np.degrees(rot[s])), peak_force_n=_mean_ci(peak[s]))
         out["cells"].setdefault(f"k_w={k:g}", {})[m] = cell
     return out
+
+
+def arm_rmse(lg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per trial ``(B,)``: RMS over time and arms of the screw error of eq. 19 between each TCP and
+    its primitive, total and its translation [m] and rotation [rad] parts (``lg``: :meth:`Context.arm_logs`)."""
+    arm_first = lambda k: jnp.moveaxis(jnp.asarray(lg[k]), 2, 1)               # (B, A, T, .)
+    parts = ex.screw_rmse(arm_first("tcp_pos"), arm_first("tcp_quat"), arm_first("ref_pos"), arm_first("ref_quat"))
+    return tuple(np.sqrt(np.mean(np.asarray(p) ** 2, axis=1)) for p in parts)
 
 
 def _mean_ci(v) -> dict:
@@ -227,8 +264,8 @@ def _mean_ci(v) -> dict:
 
 
 def wrench_rmse(a, b) -> np.ndarray:
-    """RMSE [N] of the force part between wrench profiles ``(..., T, 6)``."""
-    return np.sqrt(np.mean(np.sum((np.asarray(a)[..., :3] - np.asarray(b)[..., :3]) ** 2, -1), -1))
+    """RMSE [N] of the force part between wrench profiles ``(B, T, A, 6)``, over time and arms: ``(B,)``."""
+    return np.sqrt(np.mean(np.sum((np.asarray(a)[..., :3] - np.asarray(b)[..., :3]) ** 2, -1), axis=(1, 2)))
 
 
 def stage_generalization(ctx: Context, gp_model) -> dict:
@@ -240,16 +277,15 @@ def stage_generalization(ctx: Context, gp_model) -> dict:
     pos, quat = (a[:n] for a in ctx.eval_poses(cond))
     N = ctx.dmp_config.n_basis
     res, phys, log_dt, _ = ctx.run("generalization", cond, pos, quat, np.full(n, ctx.cfg.record.k_w),
-                                   np.zeros((n, 6, N)), ctx.cfg.record.rate_hz)
-    measured = np.asarray(res.log.wrench)
-    T = measured.shape[1]
-    t = np.arange(T) * log_dt
-    rbf, tau = ctx.dmp_config.rbf, ctx.skill.params.tau
-    profile = lambda w: np.asarray(wrench_primitive.evaluate(rbf, jnp.asarray(w), jnp.asarray(t), tau))
+                                   np.zeros((n, ctx.arms, 6, N)), ctx.cfg.record.rate_hz)
+    measured = ctx.arm_logs(res)["wrench"]                                   # (n, T, A, 6)
+    t = np.arange(measured.shape[1]) * log_dt
+    rbf, tau = ctx.dmp_config.rbf, ctx.demo_tau
+    profile = lambda w: np.moveaxis(np.asarray(wrench_primitive.evaluate(rbf, jnp.asarray(w), jnp.asarray(t), tau)), -3, -2)
     pred = profile(DQCMP.predict_weights(gp_model, dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))))
     rec = load_npz(ctx.path("record.npz"))
     nominal = profile(rec["weights"][0])[None]
-    own = profile(fit_primitives(ctx, res, log_dt))
+    own = profile(fit_primitives(ctx, measured, log_dt))
     atomic_savez(ctx.path("generalization.npz"), pos=pos, quat=quat, measured=measured, predicted=pred,
                  nominal=np.broadcast_to(nominal, measured.shape), log_dt=log_dt)
     return {"poses": n, "gp_rmse_n": _mean_ci(wrench_rmse(pred, measured)),
@@ -284,17 +320,16 @@ def stage_clips(ctx: Context, condition: str, models: dict) -> dict:
     pos, quat = d["start_pos"][picks], d["start_quat"][picks]
     x0 = dq.from_pose(jnp.asarray(pos), jnp.asarray(quat))
     W = np.concatenate([METHODS.get(str(d["method"][i])).load_impl().feed_forward(models[str(d["method"][i])], x0[j:j + 1])
-                        for j, i in enumerate(picks)])
+                        for j, i in enumerate(picks)])                       # (n, A, 6, N)
     res, phys, log_dt, _ = ctx.run(f"clips_{condition}", condition, pos, quat, d["k_w"][picks], W, ctx.cfg.log_hz,
                                    log_qpos=True)
-    ok, names, _ = outcomes(ctx.task, res, phys)
+    ok, names, _ = ctx.task.trial_outcomes(res, phys)
     os.makedirs(os.path.join(ctx.run_dir, "clips"), exist_ok=True)
-    clips = []
+    clips, lg = [], ctx.arm_logs(res)
     for j, i in enumerate(picks):
         rel = f"clips/{condition}_{d['method'][i]}_{names[j]}_k{d['k_w'][i]:g}.gif"
-        lg = res.log
-        render.write_clip(ctx.backend(condition).model, os.path.join(ctx.run_dir, rel), log_dt, lg.qpos[j], lg.tcp_pos[j],
-                          lg.ref.K_pos[j], lg.wrench[j, :, :3])
+        render.write_clip(ctx.backend(condition).model, os.path.join(ctx.run_dir, rel), log_dt, res.log.qpos[j],
+                          lg["tcp_pos"][j], lg["K_pos"][j], lg["wrench"][j, ..., :3])
         clips.append({"clip": rel, "trial": i, "logged_outcome": str(d["outcome"][i]), "replayed_outcome": names[j]})
     return {"clips": clips}
 

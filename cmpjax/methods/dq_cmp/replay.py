@@ -21,9 +21,10 @@ from cmpjax.methods.dq_cmp.config import DQCMPConfig
 
 
 def replay(run_dir: str, method: str, trial: int, condition: str = "nominal", log=print, clip: bool = True,
-           viewer: bool = False) -> dict:
+           viewer: bool = False, arm: int = 0) -> dict:
     """Re-simulate ``method``'s trial ``trial`` of the ``condition`` evaluation of ``run_dir``; writes
-    ``replay/<method>_<condition>_<trial>.{npz,png,gif}``.
+    ``replay/<method>_<condition>_<trial>.{npz,png,gif}`` (the plot shows arm ``arm``; the npz and
+    the clip every arm).
 
     Returns:
       ``{"npz", "png", "gif", "k_w", "pose", "success", "reason", "matches_log", "max_abs_diff_m"}``.
@@ -56,30 +57,32 @@ def replay(run_dir: str, method: str, trial: int, condition: str = "nominal", lo
     W = impl.feed_forward(model, dq.from_pose(jnp.asarray(pos), jnp.asarray(quat)))
     res, phys, log_dt, _ = ctx.run("replay", condition, pos, quat, d["k_w"][i:i + 1], W, cfg.log_hz,
                                    log_qpos=clip or viewer)
-    ok, names, peak = pipeline.outcomes(ctx.task, res, phys)
-    lg = res.log
-    tcp = np.asarray(lg.tcp_pos[0])
+    ok, names, peak = ctx.task.trial_outcomes(res, phys)
+    lg = {k: v[0] for k, v in ctx.arm_logs(res).items()}                    # (T, A, ...)
+    tcp = lg["tcp_pos"]
     out_dir = os.path.join(run_dir, "replay")
     os.makedirs(out_dir, exist_ok=True)
     stem = os.path.join(out_dir, f"{method}_{condition}_{trial}")
-    atomic_savez(stem + ".npz", tcp_pos=tcp, tcp_quat=np.asarray(lg.tcp_quat[0]), ref_pos=np.asarray(lg.ref.pos[0]),
-                 wrench=np.asarray(lg.wrench[0]), ff=np.asarray(lg.ref.wrench_ff[0]), log_dt=log_dt,
-                 success=bool(ok[0]), outcome=names[0], k_w=float(d["k_w"][i]))
+    atomic_savez(stem + ".npz", tcp_pos=tcp, tcp_quat=lg["tcp_quat"], ref_pos=lg["ref_pos"], wrench=lg["wrench"],
+                 ff=lg["ff"], log_dt=log_dt, success=bool(ok[0]), outcome=names[0], k_w=float(d["k_w"][i]))
     k = float(d["k_w"][i])
-    trial_figure(np.arange(tcp.shape[0]) * log_dt, tcp, np.asarray(lg.ref.pos[0]), np.asarray(lg.wrench[0]),
-                 np.asarray(lg.ref.wrench_ff[0]), stem + ".png",
-                 f"{method} on {cfg.task} ({condition}), k_w = {k:g}, trial {trial}: {names[0]}")
+    if not 0 <= arm < ctx.arms:
+        raise ValueError(f"arm must be in [0, {ctx.arms}) for {cfg.task}, got {arm}")
+    trial_figure(np.arange(tcp.shape[0]) * log_dt, tcp[:, arm], lg["ref_pos"][:, arm], lg["wrench"][:, arm],
+                 lg["ff"][:, arm], stem + ".png",
+                 f"{method} on {cfg.task} ({condition}), k_w = {k:g}, trial {trial}{f', arm {arm}' if ctx.arms > 1 else ''}: "
+                 f"{names[0]}")
     out = {"gif": None}
     if clip or viewer:
         from cmpjax.sim import render
         mdl = ctx.backend(condition).model
         if clip:
-            out["gif"] = render.write_clip(mdl, stem + ".gif", log_dt, lg.qpos[0], lg.tcp_pos[0], lg.ref.K_pos[0],
-                                           lg.wrench[0, :, :3])
+            out["gif"] = render.write_clip(mdl, stem + ".gif", log_dt, res.log.qpos[0], tcp, lg["K_pos"],
+                                           lg["wrench"][..., :3])
             if out["gif"] is None:
                 out["clip_skipped"] = render.gl_unavailable()
         if viewer:
-            render.play(mdl, lg.qpos[0], log_dt)
+            render.play(mdl, res.log.qpos[0], log_dt)
     diff = float(np.abs(d["tcp_pos"][i] - tcp).max())
     return {"npz": stem + ".npz", "png": stem + ".png", **out, "k_w": k, "pose": int(d["pose"][i]),
             "success": bool(ok[0]), "reason": names[0], "logged_reason": str(d["outcome"][i]),

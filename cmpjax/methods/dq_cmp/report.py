@@ -19,6 +19,7 @@ from cmpjax.methods import METHODS
 from cmpjax.primitives import dq_dmp, wrench_primitive
 
 FORCE_AXES = ("F_x", "F_y", "F_z")
+ARM_NAMES = {1: ("",), 2: ("left arm ", "right arm ")}      # title prefixes per number of arms
 
 
 def _ci(c: dict, scale: float = 1.0, fmt: str = "{:.3f}") -> str:
@@ -53,7 +54,7 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
     parts.append(f"DQ-DMP (N = {cfg.dmp.n_basis}, D = {cfg.dmp.damping:g}, tau = {dmp['tau_s']:.2f} s) reproduces "
                  f"the filtered demonstration with RMSE {dmp['reproduction_rmse_mm']:.2f} mm / "
                  f"{dmp['reproduction_rmse_deg']:.2f} deg (Fig. 4). Stiff training replays: {rec['success']}/"
-                 f"{rec['poses']} detached the sole.\n")
+                 f"{rec['poses']} succeeded.\n")
     for cond, ev in results["eval"].items():
         parts.append(f"### Fig. 6 ({cond}): success and screw-error RMSE per controller stiffness\n\n"
                      f"{fig6_table(ev['cells'], names)}\n\n_{caption}; RMSE of |xi| (eq. 19, m and rad mixed "
@@ -122,7 +123,7 @@ def fig6_figure(cells: dict, path: str, names: dict, title: str) -> None:
     a1.set_xlabel("controller stiffness k_w [N/m, Nm/rad]")
     a1.set_ylabel("RMSE of the screw error |xi|")
     a2.set_xlabel("controller stiffness k_w [N/m, Nm/rad]")
-    a2.set_ylabel("sole detached (95% Wilson interval)")
+    a2.set_ylabel("success (95% Wilson interval)")
     a2.set_ylim(-0.05, 1.05)
     for a in (a1, a2):
         a.grid(alpha=0.3)
@@ -133,58 +134,64 @@ def fig6_figure(cells: dict, path: str, names: dict, title: str) -> None:
 
 
 def primitive_figure(rec: dict, cfg, path: str) -> None:
-    """Fig. 5: the measured wrench of the stiff replay from the demonstration pose and its primitive."""
+    """Fig. 5 (Figs. 7-8 for two arms): the measured wrench of the stiff replay from the
+    demonstration pose and its primitive, one row per arm."""
     import matplotlib.pyplot as plt
     from cmpjax.eval.plots import save_png
-    w = rec["wrench"][0]
+    w = rec["wrench"][0]                                             # (T, A, 6)
     dt = float(rec["log_dt"])
     t = np.arange(w.shape[0]) * dt
     d = load_npz(os.path.join(os.path.dirname(path), "data", "dmp.npz"))
     rbf = dq_dmp.DQDMPConfig(n_basis=cfg.dmp.n_basis).rbf
     fit = np.asarray(wrench_primitive.evaluate(rbf, jnp.asarray(rec["weights"][0]), jnp.asarray(t), d["tau"]))
-    fig, ax = plt.subplots(1, 3, figsize=(11, 3), sharex=True)
-    for i, a in enumerate(ax):
-        a.plot(t, w[:, i], "r--", lw=1, label="measured (stiff replay)")
-        a.plot(t, fit[:, i], "b-", lw=1.2, label="wrench primitive")
-        a.set_title(f"{FORCE_AXES[i]} [N], base frame")
-        a.set_xlabel("t [s]")
-        a.grid(alpha=0.3)
-    ax[0].legend(fontsize=8)
-    fig.suptitle("Fig. 5: wrench on the robot from the demonstration pose and its primitive", fontsize=9)
+    A = w.shape[1]
+    fig, ax = plt.subplots(A, 3, figsize=(11, 3 * A), sharex=True, squeeze=False)
+    for a in range(A):
+        for i in range(3):
+            ax[a, i].plot(t, w[:, a, i], "r--", lw=1, label="measured (stiff replay)")
+            ax[a, i].plot(t, fit[a, :, i], "b-", lw=1.2, label="wrench primitive")
+            ax[a, i].set_title(f"{ARM_NAMES[A][a]}{FORCE_AXES[i]} [N], base frame", fontsize=9)
+            ax[a, i].set_xlabel("t [s]")
+            ax[a, i].grid(alpha=0.3)
+    ax[0, 0].legend(fontsize=8)
+    fig.suptitle("Wrench on the robot from the demonstration pose and its primitive (Fig. 5; Figs. 7-8 bimanual)",
+                 fontsize=9)
     fig.tight_layout()
     save_png(fig, path)
 
 
 def generalization_figure(gen: dict, dmp: dict, dmp_config, path: str, index: int = 0) -> None:
-    """Figs. 9-10 for held-out pose ``index``: its DQ-DMP path (``dmp_config``, the run's
-    ``DQDMPConfig``) against the filtered demonstration (x-z plane), and the GP-predicted
+    """Figs. 9-10 for held-out pose ``index``, one row per arm: its DQ-DMP path (``dmp_config``, the
+    run's ``DQDMPConfig``) against the filtered demonstration (x-z plane), and the GP-predicted
     primitive against the wrench measured there."""
     import matplotlib.pyplot as plt
     from cmpjax.eval.plots import save_png
-    filt = np.asarray(dq.to_pose(jnp.asarray(dmp["filtered"]))[0])
-    params = dq_dmp.DQDMPParams(weights=jnp.asarray(dmp["weights"]), goal=jnp.asarray(dmp["goal"]),
-                                tau=jnp.asarray(dmp["tau"]))
-    x0 = dq.from_pose(jnp.asarray(gen["pos"][index]), jnp.asarray(gen["quat"][index]))
-    path_new = np.asarray(dq.to_pose(dq_dmp.rollout(dmp_config, params, x0, filt.shape[0] - 1, float(dmp["dt"])))[0])
+    A = gen["measured"].shape[2]
     dt = float(gen["log_dt"])
     t = np.arange(gen["measured"].shape[1]) * dt
-    fig, ax = plt.subplots(1, 4, figsize=(14, 3))
-    ax[0].plot(filt[:, 0], filt[:, 2], "r--", label="filtered demonstration")
-    ax[0].plot(path_new[:, 0], path_new[:, 2], "b-", label="DQ-DMP from the held-out pose")
-    ax[0].set_xlabel("x [m]")
-    ax[0].set_ylabel("z [m]")
-    ax[0].set_title("Fig. 9: TCP path (base frame)", fontsize=9)
-    ax[0].legend(fontsize=7)
-    for i in range(3):
-        a = ax[i + 1]
-        a.plot(t, gen["measured"][index, :, i], "r--", lw=1, label="measured (stiff replay)")
-        a.plot(t, gen["predicted"][index, :, i], "b-", lw=1.2, label="GP-predicted primitive")
-        a.plot(t, gen["nominal"][index, :, i], "k:", lw=1, label="demonstration pose's primitive")
-        a.set_title(f"Fig. 10: {FORCE_AXES[i]} [N]", fontsize=9)
-        a.set_xlabel("t [s]")
-    ax[1].legend(fontsize=7)
-    for a in ax:
-        a.grid(alpha=0.3)
+    fig, ax = plt.subplots(A, 4, figsize=(14, 3 * A), squeeze=False)
+    for a in range(A):
+        filt = np.asarray(dq.to_pose(jnp.asarray(dmp["filtered"][:, a]))[0])
+        params = dq_dmp.DQDMPParams(weights=jnp.asarray(dmp["weights"][a]), goal=jnp.asarray(dmp["goal"][a]),
+                                    tau=jnp.asarray(dmp["tau"][a]))
+        x0 = dq.from_pose(jnp.asarray(gen["pos"][index, a]), jnp.asarray(gen["quat"][index, a]))
+        path_new = np.asarray(dq.to_pose(dq_dmp.rollout(dmp_config, params, x0, filt.shape[0] - 1, float(dmp["dt"])))[0])
+        arm = ARM_NAMES[A][a]
+        ax[a, 0].plot(filt[:, 0], filt[:, 2], "r--", label="filtered demonstration")
+        ax[a, 0].plot(path_new[:, 0], path_new[:, 2], "b-", label="DQ-DMP from the held-out pose")
+        ax[a, 0].set_xlabel("x [m]")
+        ax[a, 0].set_ylabel("z [m]")
+        ax[a, 0].set_title(f"Fig. 9: {arm}TCP path (base frame)", fontsize=9)
+        for i in range(3):
+            ax[a, i + 1].plot(t, gen["measured"][index, :, a, i], "r--", lw=1, label="measured (stiff replay)")
+            ax[a, i + 1].plot(t, gen["predicted"][index, :, a, i], "b-", lw=1.2, label="GP-predicted primitive")
+            ax[a, i + 1].plot(t, gen["nominal"][index, :, a, i], "k:", lw=1, label="demonstration pose's primitive")
+            ax[a, i + 1].set_title(f"Fig. 10: {arm}{FORCE_AXES[i]} [N]", fontsize=9)
+            ax[a, i + 1].set_xlabel("t [s]")
+    ax[0, 0].legend(fontsize=7)
+    ax[0, 1].legend(fontsize=7)
+    for x in ax.flat:
+        x.grid(alpha=0.3)
     fig.tight_layout()
     save_png(fig, path)
 

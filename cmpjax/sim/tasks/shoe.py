@@ -46,6 +46,7 @@ import numpy as np
 
 from cmpjax.geometry import quaternion
 from cmpjax.sim import robots
+from cmpjax.sim.reasons import REASON_NAMES
 from cmpjax.sim.tasks.base import Task
 from cmpjax.sim.tasks.scene import new_spec, resolve_condition, weld_data_at
 from cmpjax.sim.types import Events, PhysicsParams, SensorSpec, SimObs
@@ -280,6 +281,16 @@ class ShoeSole(Task):
         return event_state[1] * k
 
     def success(self, obs: SimObs, event_state) -> jnp.ndarray:
-        """Every glued segment released. (The shoe-force limit needs the world's adhesive; the
-        DQ-CMP pipeline checks it with :meth:`peak_shoe_force`.)"""
+        """Every glued segment released. (The shoe-force limit needs the world's adhesive:
+        :meth:`trial_outcomes` checks it.)"""
         return jnp.all(self.released(event_state))
+
+    def trial_outcomes(self, result, physics) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """Per world of a rollout result: success, outcome name (``success``, ``shoe_overload``,
+        ``not_detached`` or the world's failure reason) and the peak force on the shoe [N]."""
+        peak = np.asarray(self.peak_shoe_force(result.event_state, physics.extra["glue_k"]))
+        released = np.asarray(self.released(result.event_state)).all(-1)
+        failed, reason = np.asarray(result.failed), np.asarray(result.reason)
+        names = [REASON_NAMES[int(r)] if f else "shoe_overload" if p > self.shoe_force_limit else
+                 "success" if ok else "not_detached" for f, r, p, ok in zip(failed, reason, peak, released)]
+        return np.array([n == "success" for n in names]), names, peak
