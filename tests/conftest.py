@@ -80,7 +80,7 @@ def run_tour():
 
 # Files with the longest runs (module fixtures that train or simulate), scheduled first so the two
 # pytest-xdist workers (--dist loadfile) are not left with one long file at the end.
-_LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_sweep.py", "test_gipd_policy.py",
+_LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_dq_cmp_foam.py", "test_sweep.py", "test_gipd_policy.py",
                      "test_sim_backends.py", "test_tasks_shoe.py",
                      "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
 

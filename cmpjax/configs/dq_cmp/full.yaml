@@ -4,5 +4,5 @@ backend: auto
 n_threads: 16
 eval:
   poses: 500
-  conditions: [nominal, strong_adhesion]
+  conditions: [nominal, challenging]
   generalization_poses: 100

@@ -49,7 +49,7 @@ class EvalConfig:
     methods: tuple[str, ...] = ("dq_dmp", "dq_cmp")
     k_w: tuple[float, ...] = (50.0, 100.0, 200.0, 300.0, 400.0)   # Fig. 6 stiffnesses
     poses: int = 20               # held-out start poses per method x stiffness cell
-    conditions: tuple[str, ...] = ("nominal",)
+    conditions: tuple[str, ...] = ("nominal",)   # "challenging": the task's own (shoe: strong_adhesion)
     generalization_poses: int = 10   # held-out poses whose wrench is also measured stiffly (Figs. 9-10)
     damping_ratio: float = 1.0    # D_w from the task-space inertia (the paper does not give D_w)
     feed_twist: bool = True       # damp against the DMP's twist; False: eq. 18 as printed (against zero)
@@ -72,6 +72,13 @@ class DQCMPConfig:
     gp: GPConfig = field(default_factory=GPConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
+    @property
+    def conditions(self) -> tuple[str, ...]:
+        """``eval.conditions`` with ``challenging`` read as the task's challenging condition."""
+        from cmpjax.sim.tasks import TASKS
+        hard = TASKS.get(self.task).challenging
+        return tuple(dict.fromkeys(hard if c == "challenging" else c for c in self.eval.conditions))
+
     def check(self) -> None:
         """Rules across fields and against the registries (called by ``harness.config.parse``)."""
         from cmpjax.methods import METHODS
@@ -85,7 +92,7 @@ class DQCMPConfig:
                 raise ConfigError(f"eval.methods entry {m!r} is not a DQ-CMP-experiment method; "
                                   f"known: {', '.join(METHODS.names(paper='dq_cmp'))}")
         for c in self.eval.conditions:
-            if c not in spec.conditions:
+            if c not in spec.conditions + ("challenging",):
                 raise ConfigError(f"eval.conditions entry {c!r} is not a condition of {self.task}: {spec.conditions}")
         for name, v, lo in (("record.train_poses", self.record.train_poses, 2), ("eval.poses", self.eval.poses, 1),
                             ("eval.generalization_poses", self.eval.generalization_poses, 0),

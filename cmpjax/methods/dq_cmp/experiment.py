@@ -10,7 +10,7 @@ from cmpjax.harness import cli
 
 
 def experiment(task: str) -> cli.Experiment:
-    """The DQ-CMP experiment on registered task ``task`` (``shoe``)."""
+    """The DQ-CMP experiment on registered task ``task`` (``shoe``, ``foam``)."""
     return cli.task_experiment("dq_cmp", task, schema="cmpjax.methods.dq_cmp.config:DQCMPConfig",
                                pipeline="cmpjax.methods.dq_cmp.pipeline",
                                description="DQ-CMP vs DQ-DMP on {task} ({what}): DQ-CMP Figs. 4-6 and 9-10 in simulation")

@@ -273,7 +273,7 @@ def stage_generalization(ctx: Context, gp_model) -> dict:
     vs the demonstration pose's primitive (no generalization), and vs the pose's own fitted primitive."""
     from cmpjax.methods.dq_cmp.methods import DQCMP
     n = ctx.cfg.eval.generalization_poses
-    cond = ctx.cfg.eval.conditions[0]
+    cond = ctx.cfg.conditions[0]
     pos, quat = (a[:n] for a in ctx.eval_poses(cond))
     N = ctx.dmp_config.n_basis
     res, phys, log_dt, _ = ctx.run("generalization", cond, pos, quat, np.full(n, ctx.cfg.record.k_w),
@@ -291,7 +291,7 @@ def stage_generalization(ctx: Context, gp_model) -> dict:
     return {"poses": n, "gp_rmse_n": _mean_ci(wrench_rmse(pred, measured)),
             "nominal_primitive_rmse_n": _mean_ci(wrench_rmse(nominal, measured)),
             "own_primitive_rmse_n": _mean_ci(wrench_rmse(own, measured)),
-            "measured_peak_n": _mean_ci(np.abs(measured[..., :3]).max(axis=(1, 2)))}
+            "measured_peak_n": _mean_ci(np.abs(measured[..., :3]).max(axis=(1, 2, 3)))}
 
 
 def pick_clips(method, k_w, success) -> list[int]:
@@ -340,8 +340,8 @@ def stage_clips(ctx: Context, condition: str, models: dict) -> dict:
 def stage_plan(cfg: DQCMPConfig) -> list[str]:
     train = [f"train_{m}" for m in cfg.eval.methods]
     gen = ["generalization"] if cfg.eval.generalization_poses and "dq_cmp" in cfg.eval.methods else []
-    clips = [f"clips_{c}" for c in cfg.eval.conditions] if cfg.eval.clips else []
-    return ["demo", "dmp", "record", *train, *(f"eval_{c}" for c in cfg.eval.conditions), *gen, *clips]
+    clips = [f"clips_{c}" for c in cfg.conditions] if cfg.eval.clips else []
+    return ["demo", "dmp", "record", *train, *(f"eval_{c}" for c in cfg.conditions), *gen, *clips]
 
 
 def run_pipeline(cfg: DQCMPConfig, run_dir: str, stages: hstages.StageRunner, log: Callable[[str], None] = print) -> dict:
@@ -361,12 +361,12 @@ def run_pipeline(cfg: DQCMPConfig, run_dir: str, stages: hstages.StageRunner, lo
         results["train"][m] = step(f"train_{m}", lambda impl=impl, out=out: impl.train(ctx, os.path.join(run_dir, out)), [out])
         models[m] = impl.load(os.path.join(run_dir, out))
     results["eval"] = {c: step(f"eval_{c}", lambda c=c: stage_eval(ctx, c, models), [f"data/eval_{c}.npz"])
-                       for c in cfg.eval.conditions}
+                       for c in cfg.conditions}
     if "generalization" in stage_plan(cfg):
         results["generalization"] = step("generalization", lambda: stage_generalization(ctx, models["dq_cmp"]),
                                          ["data/generalization.npz"])
     if cfg.eval.clips:
-        results["clips"] = {c: step(f"clips_{c}", lambda c=c: stage_clips(ctx, c, models)) for c in cfg.eval.conditions}
+        results["clips"] = {c: step(f"clips_{c}", lambda c=c: stage_clips(ctx, c, models)) for c in cfg.conditions}
     info = {"task": cfg.task, "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg.seed}
     md = render_report(run_dir, cfg, info, results)
     log(md)

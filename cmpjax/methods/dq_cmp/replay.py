@@ -43,8 +43,8 @@ def replay(run_dir: str, method: str, trial: int, condition: str = "nominal", lo
         raise ValueError(f"run {run_dir} evaluated {list(cfg.eval.methods)}, not {method!r}")
     if condition == "challenging":
         condition = TASKS.get(cfg.task).challenging
-    if condition not in cfg.eval.conditions:
-        raise ValueError(f"run {run_dir} evaluated the conditions {list(cfg.eval.conditions)}, not {condition!r}")
+    if condition not in cfg.conditions:
+        raise ValueError(f"run {run_dir} evaluated the conditions {list(cfg.conditions)}, not {condition!r}")
     n = len(cfg.eval.k_w) * cfg.eval.poses
     if not 0 <= trial < n:
         raise ValueError(f"trial must be in [0, {n}) ({len(cfg.eval.k_w)} stiffnesses x {cfg.eval.poses} poses), got {trial}")
