@@ -78,10 +78,18 @@ def run_tour():
     return run
 
 
+def tiny_run(tmp_path_factory, experiment, args) -> "Path":
+    """Run an experiment (``cmpjax.harness.cli.Experiment``) with CLI ``args`` into a fresh folder;
+    returns its run folder (for module fixtures: one tiny run shared by a file's tests)."""
+    from pathlib import Path
+    from cmpjax.harness import cli
+    return Path(cli.main(experiment, ["--out", str(tmp_path_factory.mktemp("runs")), *args]))
+
+
 # Files with the longest runs (module fixtures that train or simulate), scheduled first so the two
 # pytest-xdist workers (--dist loadfile) are not left with one long file at the end.
-_LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_dq_cmp_foam.py", "test_sweep.py", "test_gipd_policy.py",
-                     "test_sim_backends.py", "test_tasks_shoe.py",
+_LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_dq_cmp_foam.py", "test_sweep.py",
+                     "test_gipd_policy.py", "test_sim_backends.py", "test_tasks_shoe.py", "test_tasks_foam.py",
                      "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
 
 

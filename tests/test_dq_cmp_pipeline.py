@@ -17,6 +17,7 @@ from cmpjax.harness import presets
 from cmpjax.io.runs import load_npz
 from cmpjax.methods.dq_cmp import experiment
 from cmpjax.methods.dq_cmp.config import DQCMPConfig
+from conftest import tiny_run
 
 # Batches of 4 worlds (training replays, generalization replays, the notebook's 2 x 2 trials) share
 # one compiled program; the evaluation is 2 methods x 2 stiffnesses x 4 poses. The clips stage is
@@ -27,9 +28,7 @@ TINY = ["eval.poses=4", "eval.k_w=[50,400]", "eval.conditions=[nominal]", "eval.
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    from cmpjax.harness import cli
-    out = tmp_path_factory.mktemp("runs")
-    return Path(cli.main(experiment.experiment("shoe"), ["--out", str(out), *TINY]))
+    return tiny_run(tmp_path_factory, experiment.experiment("shoe"), TINY)
 
 
 def test_outputs_and_fig6_claim(run_dir):
@@ -90,6 +89,8 @@ def test_config_errors_are_named():
         hconfig.parse(DQCMPConfig, presets.path("dq_cmp", "default"), ["task=boxflip"])
     with pytest.raises(hconfig.ConfigError, match="eval.k_w"):
         hconfig.parse(DQCMPConfig, presets.path("dq_cmp", "default"), ["eval.k_w=[50,-1]"])
+    with pytest.raises(hconfig.ConfigError, match="must be <= eval.poses"):
+        hconfig.parse(DQCMPConfig, presets.path("dq_cmp", "default"), ["eval.poses=3", "eval.generalization_poses=4"])
     with pytest.raises(hconfig.ConfigError, match="not a condition"):
         hconfig.parse(DQCMPConfig, presets.path("dq_cmp", "default"), ["eval.conditions=[icy]"])
     with pytest.raises(ValueError, match="belongs to the dq_cmp experiment, not the gipd one"):

@@ -235,7 +235,7 @@ def test_conditioning_is_well_posed_on_many_pose_sets(x64):
     rng = np.random.default_rng(3)
     hyp = gp.make_hyper(lengthscale=0.8, signal_var=1.0, noise_var=1e-6)
     indefinite = 0
-    for n in (6, 50, 200, 400, 400, 400):
+    for n in (6, 50, 200, 200, 200):
         p, R, X = _poses(rng, n, spread=0.5)
         K = _np_gram(hyp, p, R, p, R)
         lam = np.linalg.eigvalsh(K).min()

@@ -1,8 +1,8 @@
 """Bimanual foam-in-box (cmpjax.sim.tasks.foam) and two robots in one scene: each arm's observation
 against MuJoCo's own site Jacobian and mass matrix, a two-arm scene's first arm against the same
-arm alone, and the bent strip against Newton (the two grippers' sensed forces cancel but for the
-strip's weight, and the strip pushes them apart). The registry test (test_task_registry.py) runs
-the expert against a do-nothing policy in both conditions."""
+arm alone, the strip held straight at the start and pressed onto the box when lowered too far.
+The registry test (test_task_registry.py) runs the expert against a do-nothing policy in both
+conditions; test_dq_cmp_foam.py checks the bent strip against Newton."""
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -102,29 +102,6 @@ def test_multi_arm_rollout_refuses_single_arm_impedance_params():
                         key=jax.random.PRNGKey(0), impedance_params=impedance.impedance_params(task.robot_info))
 
 
-@pytest.fixture(scope="module")
-def bent():
-    task = get_task("foam")
-    phys = task.sample_physics(jax.random.PRNGKey(3), 2)
-    return task, experts.run(task, "nominal", phys, experts.get_expert(task))
-
-
-def test_expert_bends_the_strip_into_the_box_and_newton_holds(bent):
-    task, res = bent
-    assert np.asarray(res.success).all() and not np.asarray(res.failed).any()
-    _, names, peak = task.trial_outcomes(res, task.sample_physics(jax.random.PRNGKey(3), 2))
-    assert names == ["success", "success"] and (peak < task.box_force_limit).all()
-    # A U: the strip's two end segments are half a turn apart (|cos(angle / 2)| = 0).
-    q_end = np.asarray(res.final_obs.body_quat[:, [0, -1]])
-    np.testing.assert_allclose(np.abs(np.sum(q_end[:, 0] * q_end[:, 1], -1)), 0.0, atol=0.05)
-    # Statics at rest (the last 0.2 s): the sensed forces on the two arms sum to the strip's weight
-    # (wrench = the environment on the robot), and the bent strip pushes them apart along y.
-    w = np.asarray(res.log.wrench[:, -100:]).mean(1)                # (B, 2, 6)
-    weight = foam.N_SEG * foam.SEG_MASS * 9.81
-    np.testing.assert_allclose(w[:, :, :3].sum(1), np.tile([0.0, 0.0, -weight], (2, 1)), atol=0.15)
-    assert (w[:, 0, 1] < -2.0).all() and (w[:, 1, 1] > 2.0).all()
-
-
 def test_strip_is_held_straight_at_the_start_and_too_deep_hits_the_box():
     """The welds hold the strip straight where each world starts (no preload), and the same bend
     pushed 6 cm deeper presses the strip onto the box floor (the box's contact force is sensed)."""
@@ -140,3 +117,18 @@ def test_strip_is_held_straight_at_the_start_and_too_deep_hits_the_box():
     deep.insert = (deep.insert[0] - jnp.array([0.0, 0.0, 0.06]), deep.insert[1])
     res = experts.run(task, "nominal", phys, deep, backend=be)
     assert float(res.event_state[0]) > 1.0
+
+
+@pytest.mark.slow
+def test_mjx_matches_mujoco_while_bending():
+    """The bimanual scene on both backends (the first 0.6 s of the bend, both arms and the strip's
+    welds and springs at work): same TCP paths to tens of um, same per-arm wrench to 0.05 N."""
+    from cmpjax.sim import backends
+    task = get_task("foam")
+    phys = task.physics_at(*(a[None] for a in task.nominal_start()))
+    out = {k: experts.run(task, "nominal", phys, experts.get_expert(task), backend=backends.make_backend(k, task),
+                          duration_s=0.6) for k in ("mujoco", "mjx")}
+    a, b = out["mujoco"], out["mjx"]
+    assert np.abs(np.asarray(a.log.wrench[0, -1, :, 1])).min() > 1.0        # the strip already pushes back
+    np.testing.assert_allclose(np.asarray(b.log.tcp_pos), np.asarray(a.log.tcp_pos), atol=5e-5)
+    np.testing.assert_allclose(np.asarray(b.log.wrench), np.asarray(a.log.wrench), atol=0.05)

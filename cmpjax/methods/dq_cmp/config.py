@@ -104,5 +104,8 @@ class DQCMPConfig:
                         ("dmp.damping", self.dmp.damping), *((f"eval.k_w[{i}]", k) for i, k in enumerate(self.eval.k_w))):
             if not v > 0:
                 raise ConfigError(f"config key {name!r} must be > 0, got {v}")
+        if self.eval.generalization_poses > self.eval.poses:
+            raise ConfigError(f"config key 'eval.generalization_poses' ({self.eval.generalization_poses}) must be <= "
+                              f"eval.poses ({self.eval.poses}): the generalization study replays the first evaluation poses")
         if not self.eval.k_w:
             raise ConfigError("eval.k_w is empty: give at least one stiffness")

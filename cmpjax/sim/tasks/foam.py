@@ -21,6 +21,7 @@ grippers never above ``BOX_FORCE_LIMIT`` (checked by the DQ-CMP pipeline, ``tria
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -130,7 +131,6 @@ class FoamInBox(Task):
     @property
     def robot_infos(self):
         """Both FR3s with a flat gripper pad; null-space postures = their nominal grasp configurations."""
-        import dataclasses
         q = self.grasp_q()
         return tuple(dataclasses.replace(robots.fr3_info(tool="flat", prefix=p), q_home=tuple(float(v) for v in q[a]))
                      for a, p in enumerate(PREFIXES))
