@@ -40,6 +40,7 @@ from flax import struct
 from cmpjax._checks import trailing
 from cmpjax.control import ilqr
 from cmpjax.geometry import cholesky, quaternion
+from cmpjax.geometry import dh as dh_kin
 
 
 # ------------------------------------------------------------------------------------------------
@@ -77,16 +78,6 @@ def autodiff_jacobian(fk: Callable) -> Callable:
         return jnp.concatenate([Jp, jnp.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], axis=0)], axis=0)
 
     return jac
-
-
-def _mdh(a, d, alpha, theta):
-    """Modified (Craig) DH transform RotX(alpha) TransX(a) RotZ(theta) TransZ(d) as (R, p)."""
-    ca, sa, ct, st = jnp.cos(alpha), jnp.sin(alpha), jnp.cos(theta), jnp.sin(theta)
-    zero, one = jnp.zeros_like(theta), jnp.ones_like(theta)
-    R = jnp.stack([jnp.stack([ct, -st, zero]), jnp.stack([st * ca, ct * ca, -sa * one]),
-                   jnp.stack([st * sa, ct * sa, ca * one])])
-    p = jnp.stack([a * one, -sa * d * one, ca * d * one])
-    return R, p
 
 
 def rigid_chain_model(dh: Sequence[Sequence[float]], inertials, flange_d: float = 0.0,
@@ -132,16 +123,7 @@ def rigid_chain_model(dh: Sequence[Sequence[float]], inertials, flange_d: float 
     dh_arr = jnp.asarray(dh)
 
     def frames(q):
-        def body(c, row):
-            R, p = c
-            Ri, pi = _mdh(row[0][0], row[0][1], row[0][2], row[1])
-            p = p + R @ pi
-            R = R @ Ri
-            return (R, p), (R, p)
-
-        init = (jnp.eye(3, dtype=q.dtype), jnp.zeros(3, q.dtype))
-        _, (Rs, ps) = jax.lax.scan(body, init, (dh_arr.astype(q.dtype), q))
-        return Rs, ps
+        return dh_kin.link_frames(dh_arr, q)
 
     def body_kinematics(q):
         Rs, os = frames(q)

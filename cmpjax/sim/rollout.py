@@ -141,7 +141,7 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
             controller_fn: Callable | None = None, policy_state0: Pytree = (), executor_state0: Pytree = (),
             states_batched: bool = False, duration_s: float | None = None, log_every: int = 1,
             scan: bool | None = None, progress: Callable[[int, int], None] | None = None,
-            log_qpos: bool = False) -> RolloutResult:
+            log_qpos: bool = False, event_state0: Pytree = None) -> RolloutResult:
     """Run a closed-loop batch of ``B = physics.qpos0.shape[0]`` worlds.
 
     Args:
@@ -169,6 +169,9 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
       progress: ``(policy steps done, total)``, called after every policy step of the Python loop
         (a scanned rollout is one call: no progress inside it).
       log_qpos: also log the scene's generalized positions (``RolloutLog.qpos``, for clips).
+      event_state0: per-world initial event states ``(B, ...)`` instead of ``task.events_init()``
+        for all (e.g. a simulated operator's parameters, which ``events_step`` and ``joint_torque``
+        then read).
 
     Returns:
       RolloutResult.
@@ -190,7 +193,7 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
     policy_fn, policy_params, policy_bound = _unbind(policy_fn)
     executor_fn, executor_params, executor_bound = _unbind(executor_fn)
     hp = dict(impedance=impedance_params, sensing=sensing_params, key=key, policy_state0=policy_state0,
-              executor_state0=executor_state0, policy_params=policy_params, executor_params=executor_params)
+              executor_state0=executor_state0, event_state0=event_state0, policy_params=policy_params, executor_params=executor_params)
     fns = _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks,
                      bool(states_batched))
     worlds = backend.reset(physics)
@@ -263,7 +266,9 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
         s0 = sensing.init(hp["sensing"])
         s0 = s0 if A == 1 else _broadcast(s0, A)
         return _Carry(policy_state=ps, executor_state=es, sensing_state=_broadcast(s0, B),
-                      event_state=_broadcast(task.events_init(), B), tau_prev=obs.robot.bias)
+                      event_state=(_broadcast(task.events_init(), B) if hp["event_state0"] is None
+                                   else jax.tree_util.tree_map(_strong, hp["event_state0"])),
+                      tau_prev=obs.robot.bias)
 
     def finish(log, obs, carry, status):
         success = jax.vmap(task.success)(obs, carry.event_state) & ~status.failed
@@ -296,7 +301,7 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
     carry = fns["init_carry"](obs, hp)
     # Each jitted call gets only what it reads: a policy network's weights are not flattened and
     # checked at every control tick, nor the executor's at every replan.
-    hp_tick = dict(hp, policy_params=None, policy_state0=None, executor_state0=None)
+    hp_tick = dict(hp, policy_params=None, policy_state0=None, executor_state0=None, event_state0=None)
     hp_policy = dict(hp_tick, policy_params=hp["policy_params"], executor_params=None)
     logs, failed, reason = [], [], []
     for p in range(n_policy):
