@@ -13,8 +13,7 @@ from cmpjax.control import impedance, observer
 from cmpjax.geometry import dh
 from cmpjax.sim import operator, robots, rollout
 from cmpjax.sim.backends import make_backend
-from cmpjax.sim.tasks.base import FreeSpaceTask
-from cmpjax.sim.types import Events
+from cmpjax.sim.tasks.fixed_pose import FixedPose
 
 
 def test_point_jacobian_matches_mujoco_on_every_link(rng):
@@ -71,30 +70,12 @@ def test_bad_operator_parameters_are_named():
         operator.operator_params(**{**kw, "force": -1.0})
 
 
-class PushedArm(FreeSpaceTask):
-    """The FR3 holding its home pose while an operator pushes it (event state: the operator's
-    parameters, state, force and intention)."""
-
-    def __init__(self):
-        super().__init__("fr3", floor=False, tracked_joints=robots.FR3_JOINTS, max_time_s=2.4)
-        self.name = "pushed_fr3"
-
-    def events_step(self, ev, obs, wrench):
-        params, st, _, _ = ev
-        st, f, intent = operator.step(params, st, obs.time, obs.robot.tcp_pos)
-        return (params, st, f, intent), Events.none()
-
-    def joint_torque(self, physics, obs, ev):
-        params, _, f, _ = ev
-        return operator.joint_torque(params, obs.robot.q, f)
-
-
 def test_push_reaches_the_observer_on_every_touchable_link_and_moves_the_tcp():
     """One world per touchable link, the arm holding its pose at 300 N/m while pushed with 15 N
     along +y: the applied torque (the push's forces rebuilt from the logged TCP path, mapped by
     MuJoCo-checked Jacobians) is the robot's external torque at the next tick, and the momentum
     observer run on the logged mass matrix, bias, velocity and command converges to it."""
-    task = PushedArm()
+    task = FixedPose()
     links = operator.TOUCHABLE_LINKS
     B = len(links)
     ops = operator.sample_operators(jax.random.PRNGKey(0), B, [0.0, 1.0, 0.0], force=(15.0, 15.0),
@@ -103,7 +84,7 @@ def test_push_reaches_the_observer_on_every_touchable_link_and_moves_the_tcp():
     be = make_backend("mujoco", task, n_threads=1)
     phys = task.sample_physics(jax.random.PRNGKey(0), B)
     obs0 = be.observe(be.reset(phys))
-    ev0 = (ops, jax.vmap(operator.init)(ops, obs0.robot.tcp_pos), jnp.zeros((B, 3)), jnp.zeros((B, 6), bool))
+    ev0 = task.operator_event_state(ops, obs0)
     ip = impedance.impedance_params(task.robot_info, control_dt=task.control_dt)
 
     def hold(es, plan, obs, wrench, t, key):
@@ -113,7 +94,7 @@ def test_push_reaches_the_observer_on_every_touchable_link_and_moves_the_tcp():
 
     res = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), hold, key=jax.random.PRNGKey(0),
                           impedance_params=ip, executor_state0=(obs0.robot.tcp_pos, obs0.robot.tcp_quat),
-                          states_batched=True, event_state0=ev0, log_every=1)
+                          states_batched=True, event_state0=ev0, log_every=1, duration_s=2.4)
     lg, aux = res.log, res.log.aux
     # The operator's force at every tick, rebuilt from the logged times and TCP path.
     def forces(p, s0, t, tcp):
