@@ -97,9 +97,7 @@ def test_push_reaches_the_observer_on_every_touchable_link_and_moves_the_tcp():
                           states_batched=True, event_state0=ev0, log_every=1, duration_s=2.4)
     lg, aux = res.log, res.log.aux
     # The operator's force at every tick, rebuilt from the logged times and TCP path.
-    def forces(p, s0, t, tcp):
-        return jax.lax.scan(lambda s, x: operator.step(p, s, *x)[:2], s0, (t, tcp))[1]
-    f = jax.vmap(forces)(ops, ev0[1], jnp.asarray(lg.time), jnp.asarray(lg.tcp_pos))            # (B, T, 3)
+    f, _ = jax.vmap(operator.replay)(ops, ev0[1], lg.time, lg.tcp_pos)                          # (B, T, 3)
     tau_push = np.asarray(jax.vmap(jax.vmap(operator.joint_torque, in_axes=(None, 0, 0)))(ops, aux["q"], f))
     tau_ext = np.asarray(aux["tau_ext"])
     np.testing.assert_allclose(tau_ext[:, 1:], tau_push[:, :-1], atol=2e-3)     # held over the tick

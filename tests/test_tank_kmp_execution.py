@@ -9,6 +9,7 @@ to fill a translational tank past E*: the work a held spring takes is F^2 / (2 K
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from cmpjax.control import energy_tank, impedance
 from cmpjax.methods.tank_kmp import execution as ex
@@ -55,3 +56,19 @@ def test_held_pose_yields_to_a_push_on_its_dof_only_and_recovers_by_its_variance
         return t[back[0]] if back.size else np.inf
     assert regained(0) < regained(1)
     assert np.isfinite(regained(0))
+
+
+def test_threshold_baseline_triggers_per_dof_and_holds_on_bad_data():
+    from types import SimpleNamespace
+    p = ex.threshold_params(F_th=(10.0, 10.0, 10.0, 3.0, 3.0, 3.0))
+    pos, quat = jnp.array([0.3, 0.0, 0.5]), jnp.array([0.0, 1.0, 0.0, 0.0])
+    es = ex.init_hold(pos, quat, jnp.full(6, 0.01))
+    obs = SimpleNamespace(robot=SimpleNamespace(tcp_pos=pos + jnp.array([0.02, 0.01, 0.0]), tcp_quat=quat))
+    _, ref, aux = ex.threshold_step(p, es, (), obs, jnp.array([12.0, 5.0, 0.0, 0.0, 0.0, -4.0]), 0.0, None)
+    np.testing.assert_array_equal(aux["trigger"], [True, False, False, False, False, True])
+    np.testing.assert_allclose(aux["K"], [100.0, 1000.0, 1000.0, 100.0, 100.0, 10.0])
+    np.testing.assert_allclose(ref.pos, [0.32, 0.0, 0.5], atol=1e-7)         # the x via-point only
+    _, ref, aux = ex.threshold_step(p, es, (), obs, jnp.full(6, jnp.nan), 0.0, None)
+    assert not np.asarray(aux["trigger"]).any() and np.allclose(aux["K"], p.K_P)
+    with pytest.raises(ValueError, match="F_th > 0"):
+        ex.threshold_params(F_th=0.0)

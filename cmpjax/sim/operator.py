@@ -159,6 +159,16 @@ def step(params: OperatorParams, state: OperatorState, t, tcp_pos):
     return OperatorState(anchor=anchor, t_release=t_release), force, intent
 
 
+def replay(params: OperatorParams, state0: OperatorState, t, tcp_pos):
+    """The push over a logged episode of one world: ``force (T, 3)`` and ``intent (T, 6)`` at the
+    times ``t (T,)`` with the TCP at ``tcp_pos (T, 3)``, from ``state0`` (what ``step`` gave in the
+    rollout, when the log holds every tick)."""
+    def body(s, x):
+        s, f, intent = step(params, s, *x)
+        return s, (f, intent)
+    return jax.lax.scan(body, state0, (jnp.asarray(t), jnp.asarray(tcp_pos)))[1]
+
+
 def joint_torque(params: OperatorParams, q, force) -> jnp.ndarray:
     """``(7,)`` generalized force on the FR3's joints of ``force (3,)`` [N] at the operator's contact
     point, for joint angles ``q (7,)`` (the arm's base at the world origin)."""

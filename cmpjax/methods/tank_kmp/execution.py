@@ -1,5 +1,6 @@
 """Algorithm 1 of the energy-tank paper as a rollout executor, for a held pose (Energy tanks
-Sec. IV, the fixed-pose experiment of Sec. V-A).
+Sec. IV, the fixed-pose experiment of Sec. V-A), and the force-threshold detector it is compared
+with.
 
 Every control tick, per Cartesian DoF ``m`` of the TCP ``[x, y, z, rx, ry, rz]``:
 
@@ -64,3 +65,40 @@ def hold_step(params: energy_tank.Params, es: HoldState, plan, obs, wrench, t_pl
     ref = impedance.impedance_ref(xi[:3], quat, jnp.diag(out.K[:3]), jnp.diag(out.K[3:]))
     aux = {"E": out.E, "h": out.h, "K": out.K, "trigger": trig}
     return es.replace(tank=tank, xi=xi), ref, aux
+
+
+@struct.dataclass
+class ThresholdParams:
+    """The force-threshold baseline: DoF ``m`` counts as corrected while ``|F_e,m| > F_th,m``
+    (``(6,)`` [N, Nm]); it then holds stiffness ``K_min`` in that DoF (else ``K_P``, both ``(6,)``)
+    and takes the same DoF-specific via-points as the tanks."""
+
+    F_th: jnp.ndarray
+    K_P: jnp.ndarray
+    K_min: jnp.ndarray
+
+
+def threshold_params(F_th, K_P=(1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0), K_min=None) -> ThresholdParams:
+    """:class:`ThresholdParams` (``K_min`` defaults to ``0.1 K_P``, like the tanks').
+
+    Raises:
+      ValueError: a non-positive threshold, or ``K_min`` above ``K_P``.
+    """
+    f = jnp.float32
+    F_th, K_P = jnp.broadcast_to(jnp.asarray(F_th, f), (6,)), jnp.broadcast_to(jnp.asarray(K_P, f), (6,))
+    K_min = 0.1 * K_P if K_min is None else jnp.broadcast_to(jnp.asarray(K_min, f), (6,))
+    if not bool(jnp.all(F_th > 0)) or not bool(jnp.all((K_min >= 0) & (K_min <= K_P))):
+        raise ValueError(f"need F_th > 0 and 0 <= K_min <= K_P, got F_th={F_th}, K_P={K_P}, K_min={K_min}")
+    return ThresholdParams(F_th=F_th, K_P=K_P, K_min=K_min)
+
+
+def threshold_step(params: ThresholdParams, es: HoldState, plan, obs, wrench, t_plan, key):
+    """Rollout executor of the threshold baseline (``ParamFn(threshold_step, params)``, the same
+    :class:`HoldState`; its tank is unused). Logs ``aux``: ``K`` and ``trigger`` (6,). A non-finite
+    wrench triggers nothing."""
+    r = obs.robot
+    trig = jnp.isfinite(wrench) & (jnp.abs(jnp.where(jnp.isfinite(wrench), wrench, 0.0)) > params.F_th)
+    K = jnp.where(trig, params.K_min, params.K_P)
+    xi = jnp.where(trig, pose_xi(r.tcp_pos, r.tcp_quat, es.quat0), es.xi)
+    ref = impedance.impedance_ref(xi[:3], quaternion.exp_at(es.quat0, xi[3:]), jnp.diag(K[:3]), jnp.diag(K[3:]))
+    return es.replace(xi=xi), ref, {"K": K, "trigger": trig}
