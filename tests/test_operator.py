@@ -35,7 +35,7 @@ def test_point_jacobian_matches_mujoco_on_every_link(rng):
             np.testing.assert_allclose(J, jp[:, :7], atol=1e-6)
 
 
-def test_force_profile_rises_holds_with_tremor_and_lets_go_when_moved_far_enough():
+def test_force_profile_rises_holds_eases_near_the_target_and_lets_go():
     p = operator.operator_params(link=5, point=[0, 0, 0], direction=[0, 2.0, 0], distance=0.05, force=20.0,
                                  t_start=0.5, ramp_s=0.3, tremor=0.05)
     step = jax.jit(operator.step)
@@ -49,10 +49,12 @@ def test_force_profile_rises_holds_with_tremor_and_lets_go_when_moved_far_enough
     fy = np.array([o[1][1] for o in out])
     assert np.abs(np.array([o[1] for o in out])[:, [0, 2]]).max() == 0.0     # along the meant direction only
     assert (fy[t < 0.5] == 0).all() and abs(fy[t == 0.65].max() - 10.0) < 1.5     # half way up the ramp
-    plateau = fy[(t > 0.9) & (t < 1.9)]
+    plateau = fy[(t > 0.9) & (t < 1.55)]
     assert 20 * 0.95 - 1e-3 <= plateau.min() and plateau.max() <= 20 * 1.05 + 1e-3 and plateau.std() > 0.3
+    # Easing off over the last 2 cm (moved 4 cm at t = 1.8 s: half the force), let go 5 mm short.
+    assert abs(fy[np.isclose(t, 1.8)][0] / 20.0 - 0.5) < 0.06
     t_rel = out[-1][3]
-    assert abs(t_rel - 2.0) < 0.015                                             # moved 5 cm: let go
+    assert abs(t_rel - 1.9) < 0.015
     assert (fy[t > t_rel + 0.3 + 1e-6] == 0).all()
     intent = np.array([o[2] for o in out])
     assert not intent[:, [0, 2, 3, 4, 5]].any()

@@ -22,6 +22,14 @@ def success_cell(k: int, n: int) -> str:
     return f"{int(k)}/{int(n)} [{lo:.2f}, {hi:.2f}]"
 
 
+def mean_ci_cell(c: dict, scale: float = 1.0, fmt: str = "{:.3f}") -> str:
+    """``"mean [lo, hi]"`` of a ``harness.results.mean_ci`` dict (times ``scale``), or the mean alone
+    for fewer than 2 values."""
+    if c["n"] < 2:
+        return fmt.format(scale * c["mean"])
+    return f"{fmt.format(scale * c['mean'])} [{fmt.format(scale * c['lo'])}, {fmt.format(scale * c['hi'])}]"
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     """A GitHub Markdown table; cells are ``str()``-ed, floats to 3 decimals."""
     def fmt(x):

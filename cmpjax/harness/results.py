@@ -27,6 +27,19 @@ def count(items: Sequence[str]) -> dict[str, int]:
     return dict(Counter(items))
 
 
+def mean_ci(v) -> dict:
+    """Mean of per-trial values and its 95% t-interval (Student t, ``n - 1`` degrees of freedom):
+    ``{"mean", "lo", "hi", "n"}``; NaN bounds for fewer than 2 values, NaN values dropped."""
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    n = v.size
+    if n < 2:
+        return {"mean": float(v.mean()) if n else float("nan"), "lo": float("nan"), "hi": float("nan"), "n": n}
+    from scipy import stats
+    h = float(stats.t.ppf(0.975, n - 1) * v.std(ddof=1) / np.sqrt(n))
+    return {"mean": float(v.mean()), "lo": float(v.mean() - h), "hi": float(v.mean() + h), "n": n}
+
+
 def summary(success: Sequence[bool], reasons: Sequence[str]) -> dict:
     """One method x condition cell: ``{"success": k, "n": n, "reasons": {reason: count}}``."""
     success = np.asarray(success, bool)

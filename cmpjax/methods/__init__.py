@@ -37,7 +37,7 @@ class MethodSpec:
 
 
 def _load_entries() -> None:
-    for paper in ("gipd", "dq_cmp"):
+    for paper in ("gipd", "dq_cmp", "tank_kmp"):
         importlib.import_module(f"cmpjax.methods.{paper}.entries")
 
 

@@ -4,10 +4,11 @@ a person touches any link of a torque-controlled arm to move its skill).
 One operator (one world) pushes link ``link`` of the FR3 at ``point`` (in that link's DH frame)
 with a force along ``direction`` (world, unit): the TCP displacement the person wants. The push
 starts at ``t_start``, rises to ``force`` newtons over ``ramp_s`` seconds (minimum-jerk, like a
-hand leaning in), carries a physiological tremor (``tremor`` relative amplitude at ``tremor_hz``)
-and is let go, over another ``ramp_s``, once the TCP has moved ``distance`` metres along
-``direction`` from where it was when the push began, or after ``max_push_s`` (the person gives
-up). The force acts on the arm's joints as the generalized force ``J_p^T F`` of a point force
+hand leaning in), carries a physiological tremor (``tremor`` relative amplitude at ``tremor_hz``),
+eases off over the last ``EASE_M`` before the TCP has moved ``distance`` metres along
+``direction`` from where it was when the push began (a person steers their hand to a target, they
+do not keep pushing a robot that yields), and is let go, over another ``ramp_s``, once within
+``REACHED_M`` of it, or after ``max_push_s`` (the person gives up). The force acts on the arm's joints as the generalized force ``J_p^T F`` of a point force
 (``geometry.dh.point_jacobian``; the arm's base at the world origin), which a task applies on
 its tracked arm joints through ``Task.joint_torque``, so every observer sees it as an external
 torque, exactly as a push on that link.
@@ -33,6 +34,8 @@ from cmpjax.sim import robots
 
 INTENT_SHARE = 0.5        # |direction_i| at least this: DoF i is one the person means to move
 INTENT_LEVEL = 0.1        # the push counts as intended once above this fraction of its plateau
+EASE_M = 0.02             # m: the force falls linearly to zero over the last EASE_M before the target
+REACHED_M = 0.005         # m: within this of the target the person lets go
 # Where a person can put a hand: links 3-7 (the upper arm to the wrist), a point on the link's
 # surface about its capsule (reconstruction of the FR3's shape, robots.FR3_CAPSULES).
 TOUCHABLE_LINKS = (3, 4, 5, 6, 7)
@@ -146,14 +149,15 @@ def step(params: OperatorParams, state: OperatorState, t, tcp_pos):
     before = t < p.t_start
     anchor = jnp.where(before, tcp_pos, state.anchor)
     moved = jnp.dot(tcp_pos - anchor, p.direction)
-    done = (moved >= p.distance) | (t - p.t_start >= p.max_push_s)
+    done = (moved >= p.distance - REACHED_M) | (t - p.t_start >= p.max_push_s)
     let_go = ~before & jnp.isinf(state.t_release) & done
     t_release = jnp.where(let_go, t, state.t_release)
     rise = _min_jerk((t - p.t_start) / p.ramp_s)
     fall = 1.0 - _min_jerk(jnp.where(jnp.isinf(t_release), 0.0, (t - t_release) / p.ramp_s))
     envelope = rise * fall
+    ease = jnp.clip((p.distance - moved) / EASE_M, 0.0, 1.0)
     shake = 1.0 + p.tremor * jnp.sin(2.0 * jnp.pi * p.tremor_hz * t + p.tremor_phase)
-    force = p.force * envelope * shake * p.direction
+    force = p.force * envelope * ease * shake * p.direction
     on = envelope >= INTENT_LEVEL
     intent = jnp.concatenate([on & (jnp.abs(p.direction) >= INTENT_SHARE), jnp.zeros(3, bool)])
     return OperatorState(anchor=anchor, t_release=t_release), force, intent

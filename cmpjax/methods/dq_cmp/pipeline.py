@@ -238,8 +238,8 @@ def stage_eval(ctx: Context, condition: str, models: dict) -> dict:
     for i, (m, k) in enumerate(cells):
         s = slice(i * P, (i + 1) * P)
         cell = hresults.summary(ok[s], names[s])
-        cell.update(rmse=_mean_ci(total[s]), rmse_trans_mm=_mean_ci(1e3 * trans[s]),
-                    rmse_rot_deg=_mean_ci(np.degrees(rot[s])), peak_force_n=_mean_ci(peak[s]))
+        cell.update(rmse=hresults.mean_ci(total[s]), rmse_trans_mm=hresults.mean_ci(1e3 * trans[s]),
+                    rmse_rot_deg=hresults.mean_ci(np.degrees(rot[s])), peak_force_n=hresults.mean_ci(peak[s]))
         out["cells"].setdefault(f"k_w={k:g}", {})[m] = cell
     return out
 
@@ -250,17 +250,6 @@ def arm_rmse(lg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     arm_first = lambda k: jnp.moveaxis(jnp.asarray(lg[k]), 2, 1)               # (B, A, T, .)
     parts = ex.screw_rmse(arm_first("tcp_pos"), arm_first("tcp_quat"), arm_first("ref_pos"), arm_first("ref_quat"))
     return tuple(np.sqrt(np.mean(np.asarray(p) ** 2, axis=1)) for p in parts)
-
-
-def _mean_ci(v) -> dict:
-    """Mean and its 95% t-interval over trials (Student t for n - 1 degrees of freedom)."""
-    v = np.asarray(v, float)
-    n = v.size
-    if n < 2:
-        return {"mean": float(v.mean()) if n else float("nan"), "lo": float("nan"), "hi": float("nan"), "n": n}
-    from scipy import stats
-    h = float(stats.t.ppf(0.975, n - 1) * v.std(ddof=1) / np.sqrt(n))
-    return {"mean": float(v.mean()), "lo": float(v.mean() - h), "hi": float(v.mean() + h), "n": n}
 
 
 def wrench_rmse(a, b) -> np.ndarray:
@@ -288,10 +277,10 @@ def stage_generalization(ctx: Context, gp_model) -> dict:
     own = profile(fit_primitives(ctx, measured, log_dt))
     atomic_savez(ctx.path("generalization.npz"), pos=pos, quat=quat, measured=measured, predicted=pred,
                  nominal=np.broadcast_to(nominal, measured.shape), log_dt=log_dt)
-    return {"poses": n, "gp_rmse_n": _mean_ci(wrench_rmse(pred, measured)),
-            "nominal_primitive_rmse_n": _mean_ci(wrench_rmse(nominal, measured)),
-            "own_primitive_rmse_n": _mean_ci(wrench_rmse(own, measured)),
-            "measured_peak_n": _mean_ci(np.abs(measured[..., :3]).max(axis=(1, 2, 3)))}
+    return {"poses": n, "gp_rmse_n": hresults.mean_ci(wrench_rmse(pred, measured)),
+            "nominal_primitive_rmse_n": hresults.mean_ci(wrench_rmse(nominal, measured)),
+            "own_primitive_rmse_n": hresults.mean_ci(wrench_rmse(own, measured)),
+            "measured_peak_n": hresults.mean_ci(np.abs(measured[..., :3]).max(axis=(1, 2, 3)))}
 
 
 def pick_clips(method, k_w, success) -> list[int]:

@@ -22,12 +22,6 @@ FORCE_AXES = ("F_x", "F_y", "F_z")
 ARM_NAMES = {1: ("",), 2: ("left arm ", "right arm ")}      # title prefixes per number of arms
 
 
-def _ci(c: dict, scale: float = 1.0, fmt: str = "{:.3f}") -> str:
-    if c["n"] < 2:
-        return fmt.format(scale * c["mean"])
-    return f"{fmt.format(scale * c['mean'])} [{fmt.format(scale * c['lo'])}, {fmt.format(scale * c['hi'])}]"
-
-
 def fig6_table(cells: dict, names: dict) -> str:
     """Rows: stiffness; per method: success k/n [95% Wilson], screw-error RMSE with its 95% t-interval."""
     methods = list(dict.fromkeys(m for c in cells.values() for m in c))
@@ -38,7 +32,8 @@ def fig6_table(cells: dict, names: dict) -> str:
         row = [k.split("=")[1]]
         for m in methods:
             r = c[m]
-            row += [tables.success_cell(r["success"], r["n"]), _ci(r["rmse"]), _ci(r["rmse_trans_mm"], fmt="{:.1f}")]
+            row += [tables.success_cell(r["success"], r["n"]), tables.mean_ci_cell(r["rmse"]),
+                    tables.mean_ci_cell(r["rmse_trans_mm"], fmt="{:.1f}")]
         rows.append(row)
     return tables.markdown_table(header, rows)
 
@@ -68,12 +63,13 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
                      f"(the other poses' mean: {loo['others_mean']:.3f} N).\n")
     gen = results.get("generalization")
     if gen:
-        rows = [["GP-predicted primitive (DQ-CMP)", _ci(gen["gp_rmse_n"])],
-                ["demonstration pose's primitive (no generalization)", _ci(gen["nominal_primitive_rmse_n"])],
-                ["the pose's own fitted primitive (encoding floor)", _ci(gen["own_primitive_rmse_n"])]]
+        ci = tables.mean_ci_cell
+        rows = [["GP-predicted primitive (DQ-CMP)", ci(gen["gp_rmse_n"])],
+                ["demonstration pose's primitive (no generalization)", ci(gen["nominal_primitive_rmse_n"])],
+                ["the pose's own fitted primitive (encoding floor)", ci(gen["own_primitive_rmse_n"])]]
         parts.append(f"### Figs. 9-10: wrench generalization to {gen['poses']} held-out start poses\n\n"
                      f"Force RMSE [N] against the wrench measured in a stiff replay at each held-out pose "
-                     f"(peak {_ci(gen['measured_peak_n'], fmt='{:.1f}')} N):\n\n"
+                     f"(peak {tables.mean_ci_cell(gen['measured_peak_n'], fmt='{:.1f}')} N):\n\n"
                      f"{tables.markdown_table(['Predictor', 'RMSE [N], 95% t-interval'], rows)}\n")
     clips = [c for per in (results.get("clips") or {}).values() for c in per.get("clips", [])]
     skipped = {r["skipped"] for r in (results.get("clips") or {}).values() if "skipped" in r}
