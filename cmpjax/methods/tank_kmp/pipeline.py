@@ -8,7 +8,8 @@
 Per trial, against the operator's ground truth (``sim.operator``; ``eval.detection``): whether
 the meant DoF was detected and how fast, whether any other DoF was taken for an intention (a
 false alarm), how much of the correction the held pose kept (the via-points, eq. 17), and whether
-and when the meant DoF regained 90% of its stiffness after the last detection.
+and when the meant DoF regained 90% of its stiffness after the last detection (counted over the
+trials where the method detected anything, the only ones whose stiffness changed).
 """
 from __future__ import annotations
 
@@ -83,6 +84,7 @@ def run_method(ctx: "Context", method: str) -> dict:
     K_P = np.asarray(cfg.tank.K_P)[axis]
     t = np.arange(trig.shape[1]) * log_dt
     regain = np.full(B, np.nan)
+    softened = trig.any(axis=(1, 2))
     for b in range(B):
         fired = np.nonzero(trig[b].any(-1))[0]
         if fired.size:
@@ -90,7 +92,7 @@ def run_method(ctx: "Context", method: str) -> dict:
             regain[b] = t[back[0]] - t[fired.max()] if back.size else np.nan
     return {"direction": dirs, "axis": axis, "detected": ev["detected"][w, axis], "latency_s": ev["latency_s"][w, axis],
             "false_alarm": (ev["false_alarm"] & others).any(-1), "kept_m": kept, "regain_s": regain,
-            "meant_m": np.asarray(ops.distance), "force_n": np.asarray(ops.force), "link": np.asarray(ops.link),
+            "softened": softened, "meant_m": np.asarray(ops.distance), "force_n": np.asarray(ops.force), "link": np.asarray(ops.link),
             "trigger": trig, "intent": intent, "K": K, "wrench": np.asarray(lg.wrench), "push": force,
             "E": np.asarray(lg.aux.get("E", np.zeros_like(K))), "log_dt": log_dt, "trials_per_s": B / wall, "wall_s": wall}
 
@@ -106,7 +108,8 @@ def summarize(cfg: TankFixedPoseConfig, r: dict) -> dict:
             "n": n, "detected": int(det.sum()), "false_alarm": int(r["false_alarm"][s].sum()),
             "latency_s": hresults.mean_ci(r["latency_s"][s]), "kept_mm": hresults.mean_ci(1e3 * r["kept_m"][s]),
             "meant_mm": hresults.mean_ci(1e3 * r["meant_m"][s]),
-            "regained": int(np.isfinite(r["regain_s"][s]).sum()), "regain_s": hresults.mean_ci(r["regain_s"][s])}
+            "softened": int(r["softened"][s].sum()), "regained": int(np.isfinite(r["regain_s"][s]).sum()),
+            "regain_s": hresults.mean_ci(r["regain_s"][s])}
     return out
 
 

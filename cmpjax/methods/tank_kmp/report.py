@@ -27,11 +27,11 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
             c = r["directions"][d]
             rows.append([names[m], tables.success_cell(c["detected"], c["n"]), ci(c["latency_s"]),
                          tables.success_cell(c["false_alarm"], c["n"]), ci(c["kept_mm"], fmt="{:.1f}"),
-                         tables.success_cell(c["regained"], c["n"]), ci(c["regain_s"], fmt="{:.2f}")])
+                         tables.success_cell(c["regained"], c["softened"]), ci(c["regain_s"], fmt="{:.2f}")])
         meant = next(iter(results["eval"].values()))["directions"][d]["meant_mm"]
         parts.append(f"### Correction along {d} (meant: {ci(meant, fmt='{:.1f}')} mm)\n\n" + tables.markdown_table(
             ["Method", "Detected", "Latency [s]", "False alarm (other DoF)", "Kept correction [mm]",
-             f"Stiffness regained ({cfg.episode_s:g} s)", "Regain time [s]"], rows) + "\n")
+             f"Regained stiffness (of softened, {cfg.episode_s:g} s)", "Regain time [s]"], rows) + "\n")
     speed = ", ".join(f"{names[m]} {r['trials_per_s']:.1f}" for m, r in results["eval"].items())
     parts.append(f"Closed-loop trials/s: {speed}.\n")
     md = "\n".join(parts)
