@@ -1,6 +1,7 @@
 """Bimanual foam-in-box (cmpjax.sim.tasks.foam) and two robots in one scene: each arm's observation
 against MuJoCo's own site Jacobian and mass matrix, a two-arm scene's first arm against the same
-arm alone, the strip held straight at the start and pressed onto the box when lowered too far.
+arm alone, the strip held straight at the start, bent into a U and pressed onto the box when
+lowered too far.
 The registry test (test_task_registry.py) runs the expert against a do-nothing policy in both
 conditions; test_dq_cmp_foam.py checks the bent strip against Newton."""
 import jax
@@ -117,6 +118,9 @@ def test_strip_is_held_straight_at_the_start_and_too_deep_hits_the_box():
     deep.insert = (deep.insert[0] - jnp.array([0.0, 0.0, 0.06]), deep.insert[1])
     res = experts.run(task, "nominal", phys, deep, backend=be)
     assert float(res.event_state[0]) > 1.0
+    # Bent under its springs into a U: the two end segments half a turn apart (|cos(angle / 2)| = 0).
+    q_end = np.asarray(res.final_obs.body_quat[0, [0, -1]])
+    assert abs(float(np.sum(q_end[0] * q_end[1]))) < 0.05
 
 
 @pytest.mark.slow
