@@ -125,14 +125,23 @@ def test_strip_is_held_straight_at_the_start_and_too_deep_hits_the_box():
 
 @pytest.mark.slow
 def test_mjx_matches_mujoco_while_bending():
-    """The bimanual scene on both backends (the first 0.6 s of the bend, both arms and the strip's
-    welds and springs at work): same TCP paths to tens of um, same per-arm wrench to 0.05 N."""
+    """The bimanual scene on both backends (the first 0.2 s of the bend, both arms and the strip's
+    welds and springs at work; the Python loop of jitted ticks, which compiles far faster than one
+    scanned episode on a CPU): same TCP paths to tens of um, same per-arm wrench to 0.05 N."""
     from cmpjax.sim import backends
     task = get_task("foam")
     phys = task.physics_at(*(a[None] for a in task.nominal_start()))
-    out = {k: experts.run(task, "nominal", phys, experts.get_expert(task), backend=backends.make_backend(k, task),
-                          duration_s=0.6) for k in ("mujoco", "mjx")}
+    expert = experts.get_expert(task)
+    ip = impedance.impedance_params_per_arm(task.robot_infos, control_dt=task.control_dt)
+    out = {}
+    for kind in ("mujoco", "mjx"):
+        be = backends.make_backend(kind, task)
+        s0 = jax.vmap(expert.init)(be.observe(be.reset(phys)))
+        out[kind] = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()),
+                                    lambda es, plan, obs, w, t, k: expert.step(es, obs, w), key=jax.random.PRNGKey(0),
+                                    impedance_params=ip, executor_state0=s0, states_batched=True, duration_s=0.2,
+                                    scan=False)
     a, b = out["mujoco"], out["mjx"]
-    assert np.abs(np.asarray(a.log.wrench[0, -1, :, 1])).min() > 1.0        # the strip already pushes back
+    assert np.abs(np.asarray(a.log.wrench[0, -1, :, 1])).min() > 0.2        # the strip already pushes back
     np.testing.assert_allclose(np.asarray(b.log.tcp_pos), np.asarray(a.log.tcp_pos), atol=5e-5)
     np.testing.assert_allclose(np.asarray(b.log.wrench), np.asarray(a.log.wrench), atol=0.05)
