@@ -17,7 +17,7 @@ from conftest import tiny_run
 # Batches of 1 world (the demonstration, the generalization replay) and of 2 (the training replays;
 # 2 methods x 1 stiffness x 1 pose) share compiled programs.
 TINY = ["eval.poses=1", "eval.k_w=[50]", "eval.conditions=[nominal]", "eval.generalization_poses=1",
-        "record.train_poses=2", "gp.steps=20", "parallel=thread", "eval.clips=false"]
+        "record.train_poses=2", "gp.steps=20", "n_threads=1", "eval.clips=false"]
 
 
 @pytest.fixture(scope="module")

@@ -92,7 +92,7 @@ def test_threshold_baseline_triggers_per_dof_and_holds_on_bad_data():
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["eval.operators=2", "eval.directions=[y]", "episode_s=3.0", "operator.t_start=[0.3,0.5]",
-        "operator.force=[50,55]", "operator.distance=[0.05,0.06]", "operator.links=[7]", "parallel=thread"]
+        "operator.force=[50,55]", "operator.distance=[0.05,0.06]", "operator.links=[7]", "n_threads=1"]
 
 
 @pytest.fixture(scope="module")
