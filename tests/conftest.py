@@ -14,6 +14,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llv
 import contextlib
 import shutil
 import tempfile
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -62,7 +63,6 @@ def run_tour():
     (``CMPJAX_RUN``, 2 trials) from ``notebooks/`` and return its code cells' text output."""
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
-    from pathlib import Path
     root = Path(__file__).resolve().parents[1]
 
     def run(name, run_dir):
@@ -78,10 +78,9 @@ def run_tour():
     return run
 
 
-def tiny_run(tmp_path_factory, experiment, args) -> "Path":
+def tiny_run(tmp_path_factory, experiment, args) -> Path:
     """Run an experiment (``cmpjax.harness.cli.Experiment``) with CLI ``args`` into a fresh folder;
     returns its run folder (for module fixtures: one tiny run shared by a file's tests)."""
-    from pathlib import Path
     from cmpjax.harness import cli
     return Path(cli.main(experiment, ["--out", str(tmp_path_factory.mktemp("runs")), *args]))
 

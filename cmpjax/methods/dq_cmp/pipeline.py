@@ -38,7 +38,6 @@ from cmpjax.methods.dq_cmp import execution as ex
 from cmpjax.methods.dq_cmp.config import DQCMPConfig
 from cmpjax.primitives import dq_dmp, wrench_primitive
 from cmpjax.sim import backends, experts, rollout
-from cmpjax.sim.reasons import REASON_NAMES
 from cmpjax.sim.tasks import TASKS, get_task
 
 SPEED_EPS = 1e-3      # m/s: the demonstration's motion ends when the TCP moves slower than this
