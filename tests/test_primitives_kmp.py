@@ -3,6 +3,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from cmpjax.primitives import kmp
 
@@ -103,3 +104,30 @@ def test_jit_no_retrace(rng):
     ps = jax.vmap(lambda l: kmp.KMPParams(lengthscale=l))(jnp.array([0.05, 0.1]))
     mv, _ = jax.vmap(lambda pp: predict(pp, ref, jnp.linspace(0, 1, 4)))(ps)
     assert mv.shape == (2, 4, 3)
+
+
+def test_local_diagonal_prediction_matches_the_full_kmp(x64, rng):
+    """``predict_diag_local`` against ``predict`` on the whole reference, per output, at the
+    energy-tank skill's spacing (length scale 1.4 x the spacing): identical with the whole reference
+    as its window, and with a window of 30 of 50 points the means within 1e-3 of the data's scale
+    and the derivatives (central differences of the full KMP) within 3%."""
+    C, O = 50, 3
+    s = np.linspace(0.0, 1.0, C)
+    mu = np.cumsum(rng.normal(0, 0.01, (C, O)), 0)
+    var = rng.uniform(1e-6, 1e-3, (C, O))
+    p = kmp.KMPParams(lengthscale=0.028, lambda1=1e-3, lambda2=1e-2)
+    full = lambda q: np.array([kmp.predict(p, kmp.reference(s, mu[:, o:o + 1], var[:, o, None, None]), jnp.array([q]))[0][0, 0]
+                               for o in range(O)])
+    S = np.tile(s[:, None], (1, O))
+    scale = mu.max(0) - mu.min(0)
+    h = 1e-6
+    for q in (0.0, 0.013, 0.5, 0.731, 1.0):
+        fd = (full(q + h) - full(q - h)) / (2 * h)
+        m, dm = kmp.predict_diag_local(p, jnp.asarray(S), jnp.asarray(mu), jnp.asarray(var), jnp.asarray(q), C)
+        np.testing.assert_allclose(m, full(q), atol=1e-9)
+        np.testing.assert_allclose(dm, fd, rtol=1e-4, atol=1e-6)
+        m, dm = kmp.predict_diag_local(p, jnp.asarray(S), jnp.asarray(mu), jnp.asarray(var), jnp.asarray(q), 30)
+        assert (np.abs(m - full(q)) < 1e-3 * scale).all()
+        np.testing.assert_allclose(dm, fd, rtol=0.03, atol=0.03 * np.abs(fd).max())
+    with pytest.raises(ValueError, match="window must be"):
+        kmp.predict_diag_local(p, jnp.asarray(S), jnp.asarray(mu), jnp.asarray(var), 0.5, C + 1)

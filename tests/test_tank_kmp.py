@@ -91,7 +91,7 @@ def test_threshold_baseline_triggers_per_dof_and_holds_on_bad_data():
 
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["eval.operators=2", "eval.directions=[y]", "episode_s=3.0", "operator.t_start=[0.3,0.5]",
+TINY = ["eval.operators=2", "eval.validation_operators=2", "eval.directions=[y]", "episode_s=3.0", "operator.t_start=[0.3,0.5]",
         "operator.force=[50,55]", "operator.distance=[0.05,0.06]", "operator.links=[7]", "n_threads=1"]
 
 
@@ -104,6 +104,9 @@ def run_dir(tmp_path_factory):
 def test_every_method_runs_and_the_report_matches_the_saved_timelines(run_dir):
     m = json.loads((run_dir / "metrics.json").read_text())
     assert set(m["eval"]) == {"tank_kmp", "tank_fixed_pd", "force_threshold"}
+    # The threshold was tuned on the validation pushes along y: below them on y, above all else seen elsewhere.
+    F_th = np.asarray(m["threshold"]["F_th"])
+    assert 0 < F_th[1] < 50.0 and (run_dir / "data" / "threshold.npz").is_file()
     for name in ("tables.md", "fig3_y.png", "data/eval_tank_kmp.npz"):
         assert (run_dir / name).is_file(), name
     for method, r in m["eval"].items():

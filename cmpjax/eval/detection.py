@@ -45,3 +45,42 @@ def intention_events(trigger, intent, dt: float, grace_s: float = 0.5) -> dict:
     first = np.where(detected, np.argmax(hit, axis=-2) * dt, np.nan)
     return {"intended": intended, "detected": detected, "latency_s": first - onset,
             "false_alarm": (trig & far).any(axis=-2), "ticks": metrics.confusion(want, trig, axis=-2)}
+
+
+def tune_thresholds(force, intent, dt: float, grace_s: float = 0.5, quantiles=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-DoF force thresholds tuned on validation trials: ``F_th (M,)`` and its score ``(M,)``.
+
+    A DoF that was meant somewhere gets the threshold on ``|force|`` that maximises the number of
+    intentions detected minus false alarms (:func:`intention_events` of the trigger
+    ``|force| > F_th``, over the trials), ties to the smaller (earlier) one; candidates are quantiles
+    of ``|force|`` over the ticks and the midpoints between them (so a gap between task forces and
+    pushes gets a threshold in its middle). A DoF never meant gets the largest ``|force|`` seen on it,
+    times 1.05: no validation trial would have triggered it.
+
+    Args:
+      force: ``(B, T, M)`` sensed wrench [N, Nm]. intent: ``(B, T, M)`` bool.
+
+    Raises:
+      ValueError: shapes that differ, or a non-finite force.
+    """
+    f, want = np.abs(np.asarray(force, float)), np.asarray(intent, bool)
+    if f.shape != want.shape or f.ndim != 3:
+        raise ValueError(f"force and intent must be (B, T, M) of one shape, got {f.shape} and {want.shape}")
+    if not np.isfinite(f).all():
+        raise ValueError("tune_thresholds: the validation force contains non-finite values")
+    q = np.linspace(0.5, 0.999, 60) if quantiles is None else np.asarray(quantiles)
+    M = f.shape[-1]
+    F_th, score = np.zeros(M), np.zeros(M)
+    for m in range(M):
+        if not want[..., m].any():
+            F_th[m], score[m] = 1.05 * f[..., m].max() + 1e-9, 0.0
+            continue
+        best = (-np.inf, 0.0)
+        c0 = np.unique(np.quantile(f[..., m], q))
+        for c in np.unique(np.concatenate([c0, 0.5 * (c0[1:] + c0[:-1])])):
+            ev = intention_events(f[..., m:m + 1] > c, want[..., m:m + 1], dt, grace_s)
+            s_ = float(ev["detected"].sum() - ev["false_alarm"].sum())
+            if s_ > best[0]:
+                best = (s_, float(c))
+        score[m], F_th[m] = best
+    return F_th, score

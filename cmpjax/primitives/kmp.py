@@ -168,3 +168,36 @@ def dof_via_point(ref: Reference, s_t, x_m, m, gamma=1e-5):
     P = jnp.eye(o, dtype=ref.mu.dtype) - jnp.diag(e)
     sigma_bar = P @ ref.sigma[n] @ P + gamma * jnp.diag(e)
     return s_t, mu_bar, sigma_bar
+
+
+def predict_diag_local(params: KMPParams, s, mu, var, s_star, window: int = 30):
+    """KMP mean (Energy-tanks eq. 10) and its derivative at ONE input, for a reference with
+    diagonal covariances, from the ``window`` reference points nearest to it.
+
+    Each output ``o`` is its own KMP, ``E[xi_o(s*)] = k*_o (K_o + lambda1 diag(var_o))^-1 mu_o``, on
+    its own inputs ``s[:, o]`` (a DoF-specific via-point, eq. 17, replaces one output's slot).
+    With ``window = C`` this is :func:`predict` output by output; a smaller window drops the far
+    points, whose weight in the (nearly noise-free) interpolation decays slowly: at a length scale
+    of 1.4 reference spacings a window of 30 is within about 1e-3 of the data's scale of the full
+    KMP and its derivative within about 2% (``tests/test_primitives_kmp.py``). This makes the KMP
+    cheap enough to evaluate every control tick in a batched rollout.
+
+    Args:
+      s: ``(C, O)`` inputs per output, sorted along ``C`` (output 0's pick the window).
+      mu, var: ``(C, O)`` reference means and variances (> 0).
+      s_star: ``()`` query input. window: points used (static, ``<= C``).
+
+    Returns:
+      ``mean (O,)`` and ``dmean (O,)`` (derivative with respect to ``s``).
+    """
+    C = s.shape[0]
+    if window > C:
+        raise ValueError(f"window must be <= the reference size {C}, got {window}")
+    i0 = jnp.clip(jnp.argmin(jnp.abs(s[:, 0] - s_star)) - window // 2, 0, C - window)
+    sw, mw, vw = (jax.lax.dynamic_slice_in_dim(a, i0, window, axis=0).T for a in (s, mu, var))    # (O, W)
+    l2 = params.lengthscale ** 2
+    K = jnp.exp(-0.5 * (sw[:, :, None] - sw[:, None, :]) ** 2 / l2) + params.lambda1 * jax.vmap(jnp.diag)(vw)
+    alpha = jnp.linalg.solve(K, mw[..., None])[..., 0]                                     # (O, W)
+    d = s_star - sw
+    k = jnp.exp(-0.5 * d ** 2 / l2)
+    return jnp.sum(k * alpha, -1), jnp.sum(-d / l2 * k * alpha, -1)

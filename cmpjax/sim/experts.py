@@ -34,6 +34,7 @@ from flax import struct
 from cmpjax.control import impedance
 from cmpjax.geometry import quaternion
 from cmpjax.sim import backends, rollout
+from cmpjax.sim.tasks import bearing_ring as _ring
 from cmpjax.sim.tasks import boxflip as _bf
 from cmpjax.sim.tasks import foam as _foam
 from cmpjax.sim.tasks import lego as _lego
@@ -293,6 +294,101 @@ class FoamExpert:
         pos, quat = self.pose(s, obs.time)
         ref = jax.vmap(lambda p, q: impedance.impedance_ref(p, q, self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3)))
         return s, ref(pos, quat)
+
+
+@struct.dataclass
+class KeyframeState:
+    """A keyframed path of one world: times ``t (K,)`` [s], TCP positions ``pos (K, 3)`` and
+    orientations ``quat (K, 4)``."""
+
+    t: jnp.ndarray
+    pos: jnp.ndarray
+    quat: jnp.ndarray
+
+
+def keyframe_pose(s: KeyframeState, t):
+    """TCP pose ``(pos (3,), quat (4,))`` at time ``t`` on a keyframed path: minimum-jerk from each
+    keyframe to the next (at rest at every keyframe), held before the first and after the last."""
+    k = jnp.clip(jnp.searchsorted(s.t, t, side="right") - 1, 0, s.t.shape[0] - 2)
+    u = min_jerk((t - s.t[k]) / jnp.maximum(s.t[k + 1] - s.t[k], 1e-9))
+    return s.pos[k] + u * (s.pos[k + 1] - s.pos[k]), quaternion.slerp(s.quat[k], s.quat[k + 1], u)
+
+
+class RingExpert:
+    """The bearing-ring demonstration (kinesthetic stand-in, Energy tanks Sec. V-B): from the start,
+    over the middle of the workspace to the pad, down to the ring's rim, grasp, lift, carry it over
+    to the station while tilting it to the peg's lean, slide it down the peg, let go and back off
+    along the peg, on keyframes (``keyframes``) tracked stiffly (``k_pos`` N/m, ``k_rot`` Nm/rad).
+    The gripper closes at ``T_CLOSE`` and opens at ``T_OPEN`` [s]. Per demonstration the free-space
+    keyframes vary by a few centimetres and the grasp and insertion ones by a millimetre
+    (``demo_keyframes``): diverse where the task allows it, consistent where it is precise, as the
+    paper asks of its demonstrators (Sec. VI)."""
+
+    T_CLOSE, T_OPEN = 3.8, 8.5
+    # keyframe: (time [s], name, spread of the demonstrations at it: position [m], rotation [rad])
+    KEYS = ((0.0, "start", 0.0, 0.0), (0.8, "start", 0.0, 0.0), (2.0, "middle", 0.06, 0.08),
+            (3.0, "pregrasp", 0.004, 0.02), (3.7, "grasp", 0.001, 0.005), (4.2, "grasp", 0.001, 0.005),
+            (4.8, "lift", 0.02, 0.05), (5.8, "transfer", 0.06, 0.08), (6.8, "above_peg", 0.006, 0.02),
+            (7.3, "above_peg", 0.006, 0.02), (8.3, "on_peg", 0.001, 0.005), (8.8, "on_peg", 0.001, 0.005),
+            (9.5, "retract", 0.03, 0.05), (10.0, "retract", 0.03, 0.05))
+
+    def __init__(self, task, *, k_pos=1500.0, k_rot=60.0):
+        self.task, self.k_pos, self.k_rot = task, k_pos, k_rot
+
+    @staticmethod
+    def keyframes(shift: float = 0.0, clear: float | None = None):
+        """Nominal keyframes ``(t (K,), pos (K, 3), quat (K, 4))`` for a station moved ``shift`` m
+        along +x; ``clear`` [m] raises the middle keyframe to that height (over the obstacle)."""
+        import numpy as np
+        down, tilt = np.asarray(_ring.Q_DOWN), _ring.tilt_quat()
+        a = np.asarray(_ring.PEG_AXIS)
+        rim = np.array([_ring.RIM_OFFSET, 0.0, 0.0])
+        base = _ring.peg_base(shift)
+        g = _ring.grasp_tcp()
+        poses = {"start": (np.asarray(_ring.START_POS), down),
+                 "middle": (np.array([0.43, -0.22, 0.15 if clear is None else clear]), down),
+                 "pregrasp": (g + np.array([0.0, 0.0, 0.08]), down), "grasp": (g, down),
+                 "lift": (g + np.array([0.0, 0.0, 0.10]), down),
+                 "transfer": (np.array([0.46 + shift, 0.08, 0.24]), tilt),
+                 "above_peg": (base + a * (_ring.PEG_LEN + 0.03) - rim, tilt),
+                 "on_peg": (base + a * _ring.RING_ON_PEG - rim, tilt),
+                 "retract": (base + a * (_ring.PEG_LEN + 0.05) - rim, tilt)}
+        t = np.array([k[0] for k in RingExpert.KEYS])
+        pos = np.stack([poses[k[1]][0] for k in RingExpert.KEYS])
+        quat = np.stack([poses[k[1]][1] for k in RingExpert.KEYS])
+        return t, pos, quat
+
+    @classmethod
+    def demo_keyframes(cls, key, n: int, shift: float = 0.0):
+        """``n`` demonstrations' keyframes ``(t (n, K), pos (n, K, 3), quat (n, K, 4))``: the nominal
+        ones, each keyframe moved by uniform offsets within its spread (a keyframe used twice, a
+        stop, moves once)."""
+        import numpy as np
+        t, pos, quat = cls.keyframes(shift)
+        names = [k[1] for k in cls.KEYS]
+        uniq = list(dict.fromkeys(names))
+        k1, k2 = jax.random.split(key)
+        dp = np.asarray(jax.random.uniform(k1, (n, len(uniq), 3), minval=-1.0, maxval=1.0))
+        dr = np.asarray(jax.random.uniform(k2, (n, len(uniq), 3), minval=-1.0, maxval=1.0))
+        spread = {k[1]: (k[2], k[3]) for k in cls.KEYS}
+        idx = np.array([uniq.index(nm) for nm in names])
+        sp = np.array([spread[nm][0] for nm in uniq])[None, :, None]
+        sr = np.array([spread[nm][1] for nm in uniq])[None, :, None]
+        pos = pos[None] + (dp * sp)[:, idx]
+        dq = np.asarray(quaternion.exp(jnp.asarray((dr * sr)[:, idx])))
+        quat = np.asarray(quaternion.multiply(jnp.asarray(dq), jnp.asarray(np.broadcast_to(quat, dq.shape[:-1] + (4,)))))
+        return np.broadcast_to(t, (n, t.size)).copy(), pos, quat
+
+    def init_state(self, t, pos, quat) -> KeyframeState:
+        f = jnp.float32
+        return KeyframeState(t=jnp.asarray(t, f), pos=jnp.asarray(pos, f), quat=jnp.asarray(quat, f))
+
+    def init(self, obs: SimObs) -> KeyframeState:
+        return self.init_state(*self.keyframes())
+
+    def step(self, s: KeyframeState, obs: SimObs, wrench):
+        pos, quat = keyframe_pose(s, obs.time)
+        return s, impedance.impedance_ref(pos, quat, self.k_pos * jnp.eye(3), self.k_rot * jnp.eye(3))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -20,9 +20,15 @@ never intended (a pure force; the moment it makes about the TCP is a side effect
 
 Parameters are a pytree with one leading ``(B,)`` axis per batch of operators
 (:func:`sample_operators`); every function here is written for one world.
+
+A person correcting a *moving* skill (the bearing ring of Sec. V-B) is a :class:`GuideParams`:
+a few pushes, each leading the TCP along one direction to a level (over an obstacle, over to a
+moved station) during its own time window (:func:`sample_guides`, :func:`guide_step`,
+:func:`guide_joint_torque`).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -183,3 +189,129 @@ def joint_torque(params: OperatorParams, q, force) -> jnp.ndarray:
 def contact_point(params: OperatorParams, q) -> jnp.ndarray:
     """``(3,)`` world position of the operator's hand on the arm at joint angles ``q (7,)``."""
     return dh_kin.point_jacobian(robots.FR3_DH, q, params.link, params.point)[1]
+
+
+# ------------------------------------------------------------------------------------------------
+# Guiding a moving skill: pushes that hold the TCP at a level for a while
+# ------------------------------------------------------------------------------------------------
+@struct.dataclass
+class GuideParams:
+    """A person correcting a moving skill with ``P`` pushes (one world; leading ``(P,)`` per field).
+
+    Push ``p`` presses link ``link[p]`` (1-7) at ``point[p] (3,)`` (that link's DH frame) along
+    ``direction[p] (3,)`` (world, unit) from ``t_start[p]`` to ``t_end[p]`` [s], rising to ``force[p]``
+    [N] over ``ramp_s[p]`` and letting go over as long after ``t_end``, with tremor as
+    :class:`OperatorParams`. It leads the TCP along a path: the person's aim moves from
+    ``level_from[p]`` to ``level[p]`` [m] (the TCP's coordinate along ``direction``; e.g. up to the
+    height that clears an obstacle, over to the moved station's x) at a steady pace over the
+    ``lead_s[p]`` seconds after ``t_start``, and the force falls to zero over the last ``EASE_M`` before
+    the TCP reaches the aim, so the person leans in while the robot is short of where it should be
+    and eases off once it is there. Moving the robot along, not only holding it, is what puts
+    energy into a tank (eq. 2)."""
+
+    link: jnp.ndarray
+    point: jnp.ndarray
+    direction: jnp.ndarray
+    level_from: jnp.ndarray
+    level: jnp.ndarray
+    force: jnp.ndarray
+    t_start: jnp.ndarray
+    t_end: jnp.ndarray
+    lead_s: jnp.ndarray
+    ramp_s: jnp.ndarray
+    tremor: jnp.ndarray
+    tremor_hz: jnp.ndarray
+    tremor_phase: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class PushPlan:
+    """What one push of a :class:`GuideParams` aims at, and the ranges its operators are drawn from
+    (uniform): ``direction (3,)`` world; ``level_from`` and ``level`` [m] along it (pairs: ranges); ``t_start``,
+    ``t_end``, ``lead_s``, ``ramp_s`` [s]; ``force`` [N]; ``links`` the person may touch."""
+
+    direction: tuple[float, float, float]
+    level_from: tuple[float, float]
+    level: tuple[float, float]
+    t_start: tuple[float, float]
+    t_end: tuple[float, float]
+    lead_s: tuple[float, float] = (0.5, 1.0)
+    force: tuple[float, float] = (20.0, 40.0)
+    ramp_s: tuple[float, float] = (0.2, 0.4)
+    links: tuple[int, ...] = TOUCHABLE_LINKS
+
+
+def sample_guides(key, n: int, plans, level_offset=None, tremor=(0.02, 0.08), tremor_hz=(8.0, 12.0)) -> GuideParams:
+    """``n`` operators (leading ``(n, P)``) with one push per :class:`PushPlan` in ``plans``.
+
+    Args:
+      level_offset: optional ``(n, P)`` [m] added to each drawn final level (a per-world target,
+        e.g. a station moved by a per-world amount).
+
+    Raises:
+      ValueError: an empty ``plans``, a zero direction, a link outside 1-7 or a range with lo > hi.
+    """
+    import numpy as np
+    if not plans:
+        raise ValueError("sample_guides needs at least one PushPlan")
+    per = []
+    for i, pl in enumerate(plans):
+        d = np.asarray(pl.direction, float)
+        if d.shape != (3,) or not np.linalg.norm(d) > 0:
+            raise ValueError(f"PushPlan {i}: direction must be a non-zero (3,) vector, got {pl.direction!r}")
+        if not pl.links or not all(1 <= int(k) <= len(robots.FR3_DH) for k in pl.links):
+            raise ValueError(f"PushPlan {i}: links must be FR3 links 1..{len(robots.FR3_DH)}, got {pl.links}")
+        for name in ("level_from", "level", "t_start", "t_end", "lead_s", "force", "ramp_s"):
+            lo, hi = getattr(pl, name)
+            if lo > hi:
+                raise ValueError(f"PushPlan {i}: {name} range must have lo <= hi, got ({lo}, {hi})")
+        ks = jax.random.split(jax.random.fold_in(key, i), 13)
+        u = lambda k, lo_hi: jax.random.uniform(k, (n,), minval=lo_hi[0], maxval=lo_hi[1])
+        link = jnp.asarray(pl.links, jnp.int32)[jax.random.randint(ks[0], (n,), 0, len(pl.links))]
+        per.append(GuideParams(
+            link=link, point=jax.vmap(_surface_point)(link, jax.random.uniform(ks[1], (n,)), jax.random.uniform(ks[2], (n,))),
+            direction=jnp.broadcast_to(jnp.asarray(d / np.linalg.norm(d), jnp.float32), (n, 3)),
+            level_from=u(ks[11], pl.level_from), level=u(ks[3], pl.level), force=u(ks[4], pl.force), t_start=u(ks[5], pl.t_start), t_end=u(ks[6], pl.t_end),
+            lead_s=u(ks[12], pl.lead_s),
+            ramp_s=u(ks[7], pl.ramp_s), tremor=u(ks[8], tremor), tremor_hz=u(ks[9], tremor_hz),
+            tremor_phase=u(ks[10], (0.0, 2 * math.pi))))
+    g = jax.tree_util.tree_map(lambda *x: jnp.stack(x, axis=1), *per)
+    if level_offset is not None:
+        g = g.replace(level=g.level + jnp.asarray(level_offset, jnp.float32))
+    return g
+
+
+NEVER_S = 1e6     # s: the start of a push that never comes (finite, so the pace stays finite)
+
+
+def no_guides(n: int, n_pushes: int = 1) -> GuideParams:
+    """``n`` worlds without a person: ``n_pushes`` pushes of zero force (the same pytree shape as
+    :func:`sample_guides`, so runs with and without an operator share one compiled rollout)."""
+    z = jnp.zeros((n, n_pushes), jnp.float32)
+    return GuideParams(link=jnp.full((n, n_pushes), 7, jnp.int32), point=jnp.zeros((n, n_pushes, 3), jnp.float32),
+                       direction=jnp.zeros((n, n_pushes, 3), jnp.float32).at[..., 2].set(1.0), level_from=z, level=z, force=z,
+                       t_start=z + NEVER_S, t_end=z + NEVER_S, lead_s=z + 1.0, ramp_s=z + 0.3, tremor=z, tremor_hz=z + 10.0, tremor_phase=z)
+
+
+def guide_step(params: GuideParams, t, tcp_pos):
+    """The pushes at time ``t`` [s] with the TCP at ``tcp_pos (3,)``: ``force (P, 3)`` [N] (world)
+    and ``intent (6,)`` bool (a translational DoF is meant while a push with at least
+    ``INTENT_SHARE`` of its direction on it is above ``INTENT_LEVEL`` of its plateau; rotations never)."""
+    p = params
+    rise = _min_jerk((t - p.t_start) / p.ramp_s)
+    fall = 1.0 - _min_jerk((t - p.t_end) / p.ramp_s)
+    envelope = rise * fall
+    pace = jnp.clip((t - p.t_start) / jnp.maximum(p.lead_s, 1e-3), 0.0, 1.0)
+    aim = p.level_from + pace * (p.level - p.level_from)
+    ease = jnp.clip((aim - tcp_pos @ p.direction.T) / EASE_M, 0.0, 1.0)
+    shake = 1.0 + p.tremor * jnp.sin(2.0 * jnp.pi * p.tremor_hz * t + p.tremor_phase)
+    force = (p.force * envelope * ease * shake)[:, None] * p.direction
+    meant = (envelope >= INTENT_LEVEL)[:, None] & (jnp.abs(p.direction) >= INTENT_SHARE) & (p.force > 0)[:, None]
+    return force, jnp.concatenate([jnp.any(meant, axis=0), jnp.zeros(3, bool)])
+
+
+def guide_joint_torque(params: GuideParams, q, force) -> jnp.ndarray:
+    """``(7,)`` generalized force on the FR3's joints of the pushes ``force (P, 3)`` [N] at their
+    contact points, for joint angles ``q (7,)`` (the arm's base at the world origin)."""
+    J = jax.vmap(lambda link, point: dh_kin.point_jacobian(robots.FR3_DH, q, link, point)[0])(params.link, params.point)
+    return jnp.einsum("pij,pi->j", J, force)

@@ -11,5 +11,8 @@ for _spec in (
     MethodSpec("force_threshold", "tank_kmp", "baseline", "Force threshold",
                "a DoF is corrected while its sensed force exceeds a threshold",
                "cmpjax.methods.tank_kmp.methods:ForceThreshold"),
+    MethodSpec("no_correction", "tank_kmp", "baseline", "No correction",
+               "the skill at its nominal stiffness, whatever anyone does",
+               "cmpjax.methods.tank_kmp.methods:NoCorrection"),
 ):
     METHODS.register(_spec)

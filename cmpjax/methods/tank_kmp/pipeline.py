@@ -1,5 +1,8 @@
 """The energy-tank fixed-pose experiment (Energy tanks Sec. V-A), as resumable stages of one run.
 
+    threshold       force_threshold's per-DoF F_th, tuned (``eval.detection.tune_thresholds``) on
+                    the sensed wrench of ``eval.validation_operators`` other operators per direction
+                    pushing the stiff held pose (another seed: never the evaluation operators)
     eval_<method>   the FR3 holds its pose (``sim.tasks.fixed_pose``) while every simulated
                     operator (``eval.operators`` per direction of ``eval.directions``, the same
                     operators for every method) pushes it to move it along that direction; one
@@ -25,7 +28,7 @@ from cmpjax.control import impedance
 from cmpjax.eval import detection
 from cmpjax.harness import results as hresults
 from cmpjax.harness import stages as hstages
-from cmpjax.io.runs import atomic_savez
+from cmpjax.io.runs import atomic_savez, load_npz
 from cmpjax.methods import METHODS
 from cmpjax.methods.tank_kmp import execution as ex
 from cmpjax.methods.tank_kmp.config import DIRECTIONS, TankFixedPoseConfig
@@ -36,13 +39,15 @@ REGAINED = 0.9        # stiffness counted as regained at this fraction of K_P
 
 
 def stage_plan(cfg: TankFixedPoseConfig) -> list[str]:
-    return [f"eval_{m}" for m in cfg.eval.methods]
+    return ["threshold"] + [f"eval_{m}" for m in cfg.eval.methods]
 
 
-def sample_operators(cfg: TankFixedPoseConfig) -> tuple[operator.OperatorParams, np.ndarray]:
-    """Every direction's ``eval.operators`` operators, stacked ``(D n,)``, and each one's direction index."""
-    o, n = cfg.operator, cfg.eval.operators
+def sample_operators(cfg: TankFixedPoseConfig, validation: bool = False) -> tuple[operator.OperatorParams, np.ndarray]:
+    """Every direction's ``eval.operators`` (``eval.validation_operators``, from another seed)
+    operators, stacked ``(D n,)``, and each one's direction index."""
+    o, n = cfg.operator, cfg.eval.validation_operators if validation else cfg.eval.operators
     key = jax.random.PRNGKey(cfg.seed)
+    key = jax.random.fold_in(key, 1000) if validation else key
     per = [operator.sample_operators(jax.random.fold_in(key, i), n, DIRECTIONS[d], force=o.force, distance=o.distance,
                                      t_start=o.t_start, ramp_s=o.ramp_s, links=o.links)
            for i, d in enumerate(cfg.eval.directions)]
@@ -50,11 +55,12 @@ def sample_operators(cfg: TankFixedPoseConfig) -> tuple[operator.OperatorParams,
     return ops, np.repeat(np.arange(len(per)), n)
 
 
-def run_method(ctx: "Context", method: str) -> dict:
+def run_method(ctx: "Context", method: str, validation: bool = False) -> dict:
     """One method's batch: returns the per-trial logs and scores (module docstring), arrays over trials."""
     cfg, task, be, log = ctx.cfg, ctx.task, ctx.backend(), ctx.log
     dt = task.control_dt
-    ops, dirs = sample_operators(cfg)
+    ops, dirs = sample_operators(cfg, validation)
+    F_th = None if validation else load_npz(os.path.join(ctx.run_dir, "data", "threshold.npz"))["F_th"]
     B = dirs.size
     phys = task.sample_physics(jax.random.PRNGKey(cfg.seed), B)
     obs0 = be.observe(be.reset(phys))
@@ -65,7 +71,7 @@ def run_method(ctx: "Context", method: str) -> dict:
     t0 = time.time()
     steps = rollout.policy_steps(task, cfg.episode_s)
     with hstages.Progress(steps, f"{method}: policy steps", log) as bar:
-        res = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), METHODS.get(method).load_impl().executor(cfg, dt),
+        res = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), METHODS.get(method).load_impl().executor(cfg, dt, F_th),
                               key=jax.random.PRNGKey(cfg.seed), impedance_params=impedance.impedance_params(task.robot_info, control_dt=dt),
                               sensing_params=sensing.sensing_params(dt=dt, cutoff_hz=cfg.eval.observer_hz),
                               executor_state0=es0, states_batched=True, event_state0=ev0, log_every=every,
@@ -113,6 +119,15 @@ def summarize(cfg: TankFixedPoseConfig, r: dict) -> dict:
     return out
 
 
+def stage_threshold(ctx) -> dict:
+    """Tune force_threshold's F_th on validation operators pushing the stiff held pose."""
+    r = run_method(ctx, "no_correction", validation=True)
+    F_th, score = detection.tune_thresholds(r["wrench"], r["intent"], r["log_dt"], ctx.cfg.eval.grace_s)
+    atomic_savez(os.path.join(ctx.run_dir, "data", "threshold.npz"), F_th=F_th, score=score)
+    return {"F_th": [float(f) for f in F_th], "validation_score": [float(s) for s in score],
+            "operators": int(r["direction"].size)}
+
+
 def stage_eval(ctx, method: str) -> dict:
     r = run_method(ctx, method)
     ctx.log(f"  [eval_{method}] {r['direction'].size} trials x {ctx.cfg.episode_s:.1f} s in {r['wall_s']:.0f} s "
@@ -148,8 +163,9 @@ def run_pipeline(cfg: TankFixedPoseConfig, run_dir: str, stages: hstages.StageRu
     ctx = Context(cfg, run_dir, log)
     log(f"[tank_kmp] fixed pose: {cfg.eval.operators} operators x {len(cfg.eval.directions)} directions x "
         f"{len(cfg.eval.methods)} methods on {backends.resolve_kind(cfg.backend)}")
-    results = {"eval": {m: stages.run(f"eval_{m}", lambda m=m: stage_eval(ctx, m), [f"data/eval_{m}.npz"])
-                        for m in cfg.eval.methods}}
+    results = {"threshold": stages.run("threshold", lambda: stage_threshold(ctx), ["data/threshold.npz"])}
+    results["eval"] = {m: stages.run(f"eval_{m}", lambda m=m: stage_eval(ctx, m), [f"data/eval_{m}.npz"])
+                       for m in cfg.eval.methods}
     md = render_report(run_dir, cfg, {"seed": cfg.seed, "backend": backends.resolve_kind(cfg.backend),
                                       "device": jax.devices()[0].device_kind}, results)
     log(md)

@@ -20,7 +20,9 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
              f"_cmpjax simulation, FR3 holding its pose, backend {info['backend']} on {info['device']}, seed "
              f"{cfg.seed}; {cfg.eval.operators} simulated operators per direction (forces {cfg.operator.force[0]:g}-"
              f"{cfg.operator.force[1]:g} N on links {', '.join(map(str, cfg.operator.links))}), the same for every "
-             f"method; success counts with 95% Wilson intervals, means with 95% t-intervals._\n"]
+             f"method; success counts with 95% Wilson intervals, means with 95% t-intervals. Force threshold "
+             f"F_th [N, Nm], tuned on {cfg.eval.validation_operators} other operators per direction: "
+             f"{', '.join(f'{a} {f:.1f}' for a, f in zip(AXES, results['threshold']['F_th']))}._\n"]
     for d in cfg.eval.directions:
         rows = []
         for m, r in results["eval"].items():
