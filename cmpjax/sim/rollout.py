@@ -130,6 +130,14 @@ def _world_keys(key, i, B):
     return jax.random.split(jax.random.fold_in(key, i), B)
 
 
+def log_every_for(task, rate_hz: float) -> int:
+    """``log_every`` for about ``rate_hz`` logged ticks per second: the largest divisor of a policy
+    step's control ticks that is at most ``1 / (rate_hz control_dt)`` (at least 1)."""
+    ticks = int(round(task.policy_dt / task.control_dt))
+    want = max(1, int(round(1.0 / (rate_hz * task.control_dt))))
+    return max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= want)
+
+
 def policy_steps(task, duration_s: float | None = None) -> int:
     """Policy steps of an episode of ``duration_s`` s (default ``task.max_time_s``), at least one."""
     duration_s = task.max_time_s if duration_s is None else duration_s

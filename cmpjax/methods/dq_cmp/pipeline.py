@@ -119,12 +119,6 @@ class Context:
         generalization study; a draw disjoint from the training poses')."""
         return self.start_poses(f"eval_poses_{condition}", self.cfg.eval.poses)
 
-    def log_every(self, rate_hz: float) -> int:
-        """Control ticks per logged frame for about ``rate_hz`` (a divisor of the policy period)."""
-        ticks = int(round(self.task.policy_dt / self.task.control_dt))
-        want = max(1, int(round(1.0 / (rate_hz * self.task.control_dt))))
-        return max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= want)
-
     def run(self, label: str, condition: str, pos, quat, k_w, weights, rate_hz: float, log_qpos: bool = False) -> tuple:
         """Closed loop of the skill from start poses ``pos (B, A, 3)``, ``quat (B, A, 4)`` with
         feed-forward ``weights (B, A, 6, N)``; returns ``(RolloutResult, physics, log_dt, wall_s)``
@@ -132,7 +126,7 @@ class Context:
         t0 = time.time()
         one = (lambda a: a[:, 0]) if self.arms == 1 else (lambda a: a)
         phys = self.task.physics_at(one(pos), one(quat), condition)
-        every = self.log_every(rate_hz)
+        every = rollout.log_every_for(self.task, rate_hz)
         B = len(pos)
         steps = rollout.policy_steps(self.task, self.duration_s)
         with hstages.Progress(steps, f"{label}: policy steps", self.log) as bar:

@@ -66,8 +66,7 @@ def run_method(ctx: "Context", method: str, validation: bool = False) -> dict:
     obs0 = be.observe(be.reset(phys))
     es0 = ex.init_hold(obs0.robot.tcp_pos, obs0.robot.tcp_quat, jnp.asarray(cfg.tank.sigma2))
     ev0 = task.operator_event_state(ops, obs0)
-    ticks = int(round(task.policy_dt / dt))
-    every = max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= max(1, round(1.0 / (cfg.log_hz * dt))))
+    every = rollout.log_every_for(task, cfg.log_hz)
     t0 = time.time()
     steps = rollout.policy_steps(task, cfg.episode_s)
     with hstages.Progress(steps, f"{method}: policy steps", log) as bar:

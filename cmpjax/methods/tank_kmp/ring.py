@@ -70,10 +70,7 @@ class Context:
 
     @property
     def log_every(self) -> int:
-        """Control ticks per log entry: the largest divisor of a policy step at most ``1 / (log_hz dt)``."""
-        ticks = int(round(self.task.policy_dt / self.task.control_dt))
-        want = max(1, round(1.0 / (self.cfg.log_hz * self.task.control_dt)))
-        return max(d for d in range(1, ticks + 1) if ticks % d == 0 and d <= want)
+        return rollout.log_every_for(self.task, self.cfg.log_hz)
 
     def data(self, name: str) -> str:
         return os.path.join(self.run_dir, "data", name)
