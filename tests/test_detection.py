@@ -42,3 +42,16 @@ def test_batched_worlds_and_bad_input():
         detection.intention_events(trig[:, :, :3], want, 0.02)
     with pytest.raises(ValueError, match="dt > 0"):
         detection.intention_events(trig, want, 0.0)
+
+
+def test_a_trigger_held_on_past_its_intention_is_its_tail_not_a_false_alarm():
+    dt = 0.01
+    want, trig = _timeline(), _timeline()
+    want[20:40, 0] = True
+    trig[25:95, 0] = True                  # a tank draining slowly: on from 0.25 s to 0.94 s
+    trig[80:85, 2] = True                  # DoF 2 turns on, never meant
+    out = detection.intention_events(trig, want, dt, grace_s=0.1)
+    np.testing.assert_array_equal(out["false_alarm"], [False, False, True])
+    trig[60, 0], trig[61:64, 0] = False, True     # off for one tick, then on again 0.2 s after the intention
+    assert detection.intention_events(trig, want, dt, grace_s=0.1)["false_alarm"][0]
+    np.testing.assert_array_equal(detection.onsets(trig)[:, 0].nonzero()[0], [25, 61])

@@ -9,8 +9,10 @@ Per world and DoF (``(..., M)``):
 * ``intended``: the DoF was meant at some tick;
 * ``detected``: intended, and triggered while meant or within ``grace_s`` after;
 * ``latency_s``: from the first intended tick to the first such trigger (NaN if not detected);
-* ``false_alarm``: triggered at a tick farther than ``grace_s`` from every intended tick of that
-  DoF (a task force, or a push on another DoF, taken for an intention).
+* ``false_alarm``: a detection began (the trigger turned on) at a tick farther than ``grace_s``
+  from every intended tick of that DoF (a task force, or a push on another DoF, taken for an
+  intention). A trigger that stays on after an intention, as a tank's ``h >= h_th`` does while it
+  drains, is that detection's tail, not a new one.
 
 Tick-level counts (precision and recall of the trigger timeline) come from
 :func:`cmpjax.eval.metrics.confusion`.
@@ -37,14 +39,32 @@ def intention_events(trigger, intent, dt: float, grace_s: float = 0.5) -> dict:
     idx = np.arange(T)
     count = lambda lo, hi: np.take(c, np.clip(hi, 0, T), axis=-2) - np.take(c, np.clip(lo, 0, T), axis=-2)
     near = count(idx - g, idx + 1) > 0
-    far = count(idx - g, idx + g + 1) == 0
+    far = far_from_intent(want, dt, grace_s)
     intended = want.any(axis=-2)
     hit = trig & near
     detected = intended & hit.any(axis=-2)
     onset = np.where(intended, np.argmax(want, axis=-2) * dt, np.nan)
     first = np.where(detected, np.argmax(hit, axis=-2) * dt, np.nan)
     return {"intended": intended, "detected": detected, "latency_s": first - onset,
-            "false_alarm": (trig & far).any(axis=-2), "ticks": metrics.confusion(want, trig, axis=-2)}
+            "false_alarm": (onsets(trig) & far).any(axis=-2), "ticks": metrics.confusion(want, trig, axis=-2)}
+
+
+def onsets(trigger) -> np.ndarray:
+    """``(..., T, M)`` bool: the ticks where ``trigger`` turns on (on now, off the tick before)."""
+    trig = np.asarray(trigger, bool)
+    before = np.concatenate([np.zeros_like(trig[..., :1, :]), trig[..., :-1, :]], axis=-2)
+    return trig & ~before
+
+
+def far_from_intent(intent, dt: float, grace_s: float) -> np.ndarray:
+    """``(..., T, M)`` bool: no intended tick of the DoF within ``grace_s`` either side."""
+    want = np.asarray(intent, bool)
+    T = want.shape[-2]
+    g = int(round(grace_s / dt))
+    c = np.concatenate([np.zeros_like(want[..., :1, :], int), np.cumsum(want, axis=-2)], axis=-2)
+    idx = np.arange(T)
+    lo, hi = np.clip(idx - g, 0, T), np.clip(idx + g + 1, 0, T)
+    return (np.take(c, hi, axis=-2) - np.take(c, lo, axis=-2)) == 0
 
 
 def tune_thresholds(force, intent, dt: float, grace_s: float = 0.5, quantiles=None) -> tuple[np.ndarray, np.ndarray]:

@@ -165,7 +165,10 @@ def run_pipeline(cfg: TankFixedPoseConfig, run_dir: str, stages: hstages.StageRu
     results = {"threshold": stages.run("threshold", lambda: stage_threshold(ctx), ["data/threshold.npz"])}
     results["eval"] = {m: stages.run(f"eval_{m}", lambda m=m: stage_eval(ctx, m), [f"data/eval_{m}.npz"])
                        for m in cfg.eval.methods}
-    md = render_report(run_dir, cfg, {"seed": cfg.seed, "backend": backends.resolve_kind(cfg.backend),
-                                      "device": jax.devices()[0].device_kind}, results)
-    log(md)
+    log(render_report(run_dir, cfg, run_info(cfg), results))
     return results
+
+
+def run_info(cfg) -> dict:
+    """What a report names about the run: seed, physics backend and the JAX device."""
+    return {"seed": cfg.seed, "backend": backends.resolve_kind(cfg.backend), "device": jax.devices()[0].device_kind}

@@ -12,9 +12,9 @@
 
 Scores per trial: task success (ring on the moved peg, released, obstacle never touched) of the
 corrected run and of the replay; detection of each push on its DoF (z: over the obstacle, x: to
-the station) and its latency; false detections during task contact (the grasp, the insertion:
-ticks within 0.3 s of the gripper closing or opening, or with the ring touching the peg) and
-anywhere; the largest change of the DoFs nobody corrected (y and the rotations) between the
+the station) and its latency; false detections (a detection beginning far from every intended
+tick: ``eval.detection``) during task contact (the grasp, the insertion: ticks within 0.3 s of the
+gripper closing or opening, or with the ring touching the peg) and anywhere; the largest change of the DoFs nobody corrected (y and the rotations) between the
 learned and the corrected skill; whether the z stiffness was back to 90% of K_P when the gripper
 closed (the paper's Fig. 6: a fixed small P_d leaves the robot compliant and the pick fails) and
 how long after the person let go of the obstacle push it came back.
@@ -194,10 +194,7 @@ def run_method(ctx: Context, method: str) -> dict:
     grip = np.asarray(phys.extra["grip"])
     peg_touch = np.asarray(lg.contact_force)[..., len(br.OBSTACLE_PAIRS)] > 0
     contact = (np.abs(t[None] - grip[:, :1]) < CONTACT_WINDOW_S) | (np.abs(t[None] - grip[:, 1:]) < CONTACT_WINDOW_S) | peg_touch
-    g = int(round(cfg.eval.grace_s / log_dt))
-    meant_near = np.stack([np.convolve(np.ones(2 * g + 1), intent[b, :, m].astype(float), "same") > 0
-                           for b in range(n) for m in range(6)]).reshape(n, 6, -1).transpose(0, 2, 1)
-    false_trig = trig & ~meant_near
+    false_trig = detection.onsets(trig) & detection.far_from_intent(intent, log_dt, cfg.eval.grace_s)
     K_P = np.asarray(cfg.tank.K_P)
     close_i = np.clip(np.searchsorted(t, grip[:, 0]), 0, t.size - 1)
     stiff_at_pick = K[np.arange(n), close_i, 2] >= REGAINED * K_P[2]
@@ -248,6 +245,7 @@ def stage_eval(ctx: Context, method: str) -> dict:
 
 def run_pipeline(cfg: TankRingConfig, run_dir: str, stages: hstages.StageRunner, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) every stage; returns the results written to ``metrics.json``."""
+    from cmpjax.methods.tank_kmp.pipeline import run_info
     from cmpjax.methods.tank_kmp.ring_report import render_report
     ctx = Context(cfg, run_dir, log)
     log(f"[tank_kmp] bearing ring: {cfg.skill.demos} demonstrations, {cfg.eval.operators} operators x "
@@ -257,7 +255,5 @@ def run_pipeline(cfg: TankRingConfig, run_dir: str, stages: hstages.StageRunner,
                "threshold": stages.run("threshold", lambda: stage_threshold(ctx), ["data/threshold.npz"])}
     results["eval"] = {m: stages.run(f"eval_{m}", lambda m=m: stage_eval(ctx, m), [f"data/eval_{m}.npz"])
                        for m in cfg.eval.methods}
-    md = render_report(run_dir, cfg, {"seed": cfg.seed, "backend": backends.resolve_kind(cfg.backend),
-                                      "device": jax.devices()[0].device_kind}, results)
-    log(md)
+    log(render_report(run_dir, cfg, run_info(cfg), results))
     return results
