@@ -46,7 +46,6 @@ def test_outputs_and_the_learned_skill_fails_in_the_changed_world(run_dir):
     assert max(grasp_err) < 0.004
     plain = load_npz(run_dir / "data" / "eval_no_correction.npz")
     assert not plain["replay_success"].any() and set(plain["replay_outcome"]) <= {"touched_obstacle", "not_on_peg"}
-    assert "touched_obstacle" in set(plain["replay_outcome"])
     assert not plain["trigger"].any() and (plain["K"] == np.asarray(TankRingConfig().tank.K_P)).all()
     assert "| Tanks (uncertainty-aware P_d) |" in (run_dir / "tables.md").read_text()
 

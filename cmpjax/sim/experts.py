@@ -346,7 +346,7 @@ class RingExpert:
         base = _ring.peg_base(shift)
         g = _ring.grasp_tcp()
         poses = {"start": (np.asarray(_ring.START_POS), down),
-                 "middle": (np.array([0.43, -0.22, 0.12 if clear is None else clear]), down),
+                 "middle": (np.array([0.43, -0.22, 0.15 if clear is None else clear]), down),
                  "pregrasp": (g + np.array([0.0, 0.0, 0.08]), down), "grasp": (g, down),
                  "lift": (g + np.array([0.0, 0.0, 0.10]), down),
                  "transfer": (np.array([0.46 + shift, 0.08, 0.24]), tilt),

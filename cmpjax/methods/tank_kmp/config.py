@@ -131,7 +131,7 @@ class RingOperatorConfig:
     ramp_s: tuple[float, float] = (0.2, 0.4)
     links: tuple[int, ...] = (5, 6, 7)
     obstacle_from: tuple[float, float] = (0.17, 0.19)
-    obstacle_level: tuple[float, float] = (0.29, 0.32)
+    obstacle_level: tuple[float, float] = (0.26, 0.29)
     obstacle_start: tuple[float, float] = (0.1, 0.4)
     obstacle_end: tuple[float, float] = (2.3, 2.7)
     obstacle_lead: tuple[float, float] = (0.8, 1.2)

@@ -59,7 +59,7 @@ PEG_R, PEG_LEN, PEG_TILT = 0.018, 0.07, math.radians(20.0)
 PEG_AXIS = (0.0, -math.sin(PEG_TILT), math.cos(PEG_TILT))
 RING_ON_PEG = 0.03                            # where the ring rests when inserted, along the axis from its base
 STATION_SHIFT = (0.03, 0.05)                  # the moved station's offset along +x (changed condition)
-OBSTACLE_XY, OBSTACLE_HALF, OBSTACLE_TOP = (0.43, -0.22), 0.06, 0.22
+OBSTACLE_XY, OBSTACLE_HALF, OBSTACLE_TOP = (0.43, -0.22), 0.035, 0.19
 OBSTACLE_AWAY = (-0.8, 0.8)                   # where it stands in the nominal condition
 # The grasp (reconstruction: a stiff parallel gripper holding the rim).
 GRASP_K, GRASP_KR = 3000.0, 3.0               # N/m, Nm/rad
