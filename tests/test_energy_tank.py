@@ -182,6 +182,8 @@ def test_invalid_input_holds_and_no_nan():
 
 
 def test_shapes_and_bad_input():
+    with pytest.raises(ValueError, match="E_max > 0"):
+        et.make_params(6, E_max=-1.0, E_star=-2.0)
     with pytest.raises(ValueError, match="E_star < E_max"):
         et.make_params(6, E_star=2.0)
     with pytest.raises(ValueError, match="K_P"):

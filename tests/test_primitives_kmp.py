@@ -131,3 +131,14 @@ def test_local_diagonal_prediction_matches_the_full_kmp(x64, rng):
         np.testing.assert_allclose(dm, fd, rtol=0.03, atol=0.03 * np.abs(fd).max())
     with pytest.raises(ValueError, match="window must be"):
         kmp.predict_diag_local(p, jnp.asarray(S), jnp.asarray(mu), jnp.asarray(var), 0.5, C + 1)
+
+
+def test_non_spd_reference_covariance_is_named():
+    s, mu = np.linspace(0, 1, 4), np.zeros((4, 2))
+    sig = np.stack([np.eye(2)] * 4)
+    sig[2] = [[1.0, 2.0], [2.0, 1.0]]            # symmetric, indefinite
+    with pytest.raises(ValueError, match=r"symmetric positive definite; reference point\(s\) \[2\]"):
+        kmp.reference(s, mu, sig)
+    sig[2] = [[1.0, 0.5], [0.0, 1.0]]            # not symmetric
+    with pytest.raises(ValueError, match="symmetric positive definite"):
+        kmp.reference(s, mu, sig)

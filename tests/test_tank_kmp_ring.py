@@ -147,3 +147,37 @@ def test_config_errors_are_named():
         hconfig.parse(TankRingConfig, path, ["operator.station_start=[7,6]"])
     with pytest.raises(hconfig.ConfigError, match="unknown config key"):
         hconfig.parse(TankRingConfig, path, ["eval.operatorz=3"])
+
+
+@pytest.mark.slow
+def test_mjx_matches_mujoco_grasping_lifting_and_pushed():
+    """The ring scene on both backends (the Python loop of jitted ticks, which compiles far faster
+    than one scanned episode on a CPU): the arm starts at the grasp, closes on the ring at once and
+    lifts it while an operator pushes the forearm up: same TCP and ring paths and sensed wrench."""
+    from cmpjax.control import impedance
+    from cmpjax.sim import backends, experts, robots, rollout
+    task = br.BearingRing()
+    m = task.model("changed")
+    phys = task.with_grip(task.sample_physics(jax.random.PRNGKey(0), 1, "changed"), 0.0, 10.0)
+    q = robots.solve_ik(m, robots.fr3_info(tool="finger"), br.grasp_tcp(), br.Q_DOWN, q0=task.start_q())
+    adr = [m.jnt_qposadr[m.joint(j).id] for j in robots.FR3_JOINTS]
+    phys = phys.replace(qpos0=phys.qpos0.at[:, np.asarray(adr)].set(jnp.asarray(q, jnp.float32)))
+    plan = operator.PushPlan(direction=(0.0, 0.0, 1.0), level_from=(0.05, 0.05), level=(0.3, 0.3), t_start=(0.1, 0.1),
+                             t_end=(0.5, 0.5), lead_s=(0.3, 0.3), force=(30.0, 30.0), links=(6,))
+    guides = operator.sample_guides(jax.random.PRNGKey(1), 1, (plan,))
+    g = br.grasp_tcp()
+    ex_ = experts.RingExpert(task)
+    st = ex_.init_state(np.array([[0.0, 0.1, 0.4]]), np.array([[g, g, g + [0.0, 0.0, 0.05]]]), np.tile(br.Q_DOWN, (1, 3, 1)))
+    out = {}
+    for kind in ("mujoco", "mjx"):
+        be = backends.make_backend(kind, task, "changed")
+        out[kind] = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), lambda es, p, obs, w, t, k: ex_.step(es, obs, w),
+                                    key=jax.random.PRNGKey(0), executor_state0=st, states_batched=True,
+                                    impedance_params=impedance.impedance_params(task.robot_info, control_dt=task.control_dt),
+                                    event_state0=task.event_state(phys, guides), duration_s=0.4, scan=False)
+    a, b = out["mujoco"], out["mjx"]
+    assert bool(a.event_state.grasped[0]) and bool(b.event_state.grasped[0])
+    assert float(a.log.body_pos[0, -1, 0, 2]) > br.RING_REST[2] + 0.01          # the ring is off its pad
+    np.testing.assert_allclose(np.asarray(b.log.tcp_pos), np.asarray(a.log.tcp_pos), atol=2e-4)
+    np.testing.assert_allclose(np.asarray(b.log.body_pos), np.asarray(a.log.body_pos), atol=5e-4)
+    np.testing.assert_allclose(np.asarray(b.log.wrench[..., :3]), np.asarray(a.log.wrench[..., :3]), atol=0.5)

@@ -93,7 +93,7 @@ def make_params(
     ``h_th = 0.8`` of Sec. V-B. ``K_min`` defaults to ``0.1 K_P`` (reconstruction: not given).
 
     Raises:
-      ValueError: ``E_star >= E_max``, ``sigma2_min >= sigma2_max``, non-positive ``dt``, negative
+      ValueError: ``E_max <= 0``, ``E_star >= E_max``, ``sigma2_min >= sigma2_max``, non-positive ``dt``, negative
         dissipation, an unknown ``variance_map``, or a ``K_P`` whose length is not ``n_dof``.
     """
     if variance_map not in VARIANCE_MAPS:
@@ -105,7 +105,7 @@ def make_params(
     p = dict(E_max=vec("E_max", E_max), E_star=vec("E_star", E_star), P_d_min=vec("P_d_min", P_d_min),
              P_d_max=vec("P_d_max", P_d_max), sigma2_min=vec("sigma2_min", sigma2_min),
              sigma2_max=vec("sigma2_max", sigma2_max), K_P=K_P, K_min=K_min)
-    checks = [("E_star < E_max", p["E_star"] < p["E_max"]), ("E_star >= 0", p["E_star"] >= 0),
+    checks = [("E_max > 0", p["E_max"] > 0), ("E_star < E_max", p["E_star"] < p["E_max"]), ("E_star >= 0", p["E_star"] >= 0),
               ("sigma2_min < sigma2_max", p["sigma2_min"] < p["sigma2_max"]),
               ("0 <= P_d_min <= P_d_max", (p["P_d_min"] >= 0) & (p["P_d_min"] <= p["P_d_max"])),
               ("K_min <= K_P", p["K_min"] <= p["K_P"])]

@@ -55,7 +55,8 @@ def reference(s, mu, sigma, capacity: int | None = None) -> Reference:
     """Build a :class:`Reference` from ``N`` points, padded with invalid slots to ``capacity``.
 
     Args:
-      s: ``(N,)`` or ``(N, I)`` inputs (e.g. time, s). mu: ``(N, O)``. sigma: ``(N, O, O)`` SPD.
+      s: ``(N,)`` or ``(N, I)`` inputs (e.g. time, s). mu: ``(N, O)``. sigma: ``(N, O, O)`` SPD
+        (checked when concrete: a ValueError names the points that are not).
       capacity: total slots (``>= N``; ``None``: ``N``), room for appended via-points.
     """
     s = jnp.asarray(s)
@@ -68,6 +69,14 @@ def reference(s, mu, sigma, capacity: int | None = None) -> Reference:
     sigma = trailing("sigma", sigma, (o, o))
     if sigma.shape[0] != n:
         raise ValueError(f"sigma must have shape ({n}, {o}, {o}), got {tuple(sigma.shape)}")
+    if not isinstance(sigma, jax.core.Tracer):
+        import numpy as np
+        S = np.asarray(sigma, float)
+        bad = ~np.all(np.isclose(S, np.swapaxes(S, -1, -2), rtol=1e-5, atol=1e-12), axis=(-1, -2))
+        bad |= np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2))).min(-1) <= 0
+        if bad.any():
+            raise ValueError(f"sigma must be symmetric positive definite; reference point(s) "
+                             f"{np.flatnonzero(bad)[:5].tolist()} are not")
     cap = n if capacity is None else int(capacity)
     if cap < n:
         raise ValueError(f"capacity must be >= {n}, got {capacity!r}")
