@@ -12,6 +12,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 
 import contextlib
+import resource
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
@@ -20,12 +23,28 @@ import pytest
 
 from cmpjax.io import compile_cache
 
-# JAX's persistent compilation cache is off in the suite (unless CMPJAX_COMPILATION_CACHE is set):
-# in four suite runs (jax 0.10.2) an xdist worker died inside XLA while writing a cache entry
-# (an abort in executable.serialize, segfaults in compile and in compilation_cache.put_executable),
-# in three different tests. Each test file's programs are still shared in-process (one worker per file).
-os.environ.setdefault(compile_cache.ENV, "0")
+# XLA's CPU compiler recurses deeply on large programs: in four suite runs a worker died inside it
+# (segfaults in compile and in the compilation cache's write, an abort in executable.serialize,
+# in four different tests; with the cache off too), the mark of a stack overflow on the main
+# thread's default 8 MB stack. Raise its limit to 256 MB (checked as the stack grows; a cause not proven).
+_soft, _hard = resource.getrlimit(resource.RLIMIT_STACK)
+_want = 256 << 20
+if _soft != resource.RLIM_INFINITY and _soft < _want:
+    resource.setrlimit(resource.RLIMIT_STACK, (_want if _hard == resource.RLIM_INFINITY else min(_want, _hard), _hard))
+
+# One compilation cache per suite run, shared by the xdist workers (they inherit the variable from
+# the controller, which creates it): the GIPD pipeline tests rerun the same tiny experiment and load
+# its compiled functions instead of compiling them again. Fresh each run, so timings stay cold-start.
+if "PYTEST_XDIST_WORKER" not in os.environ and compile_cache.ENV not in os.environ:
+    os.environ[compile_cache.ENV] = _SUITE_CACHE = tempfile.mkdtemp(prefix="cmpjax-test-jax-cache-")
+else:
+    _SUITE_CACHE = None
 compile_cache.enable()
+
+
+def pytest_unconfigure(config):
+    if _SUITE_CACHE:
+        shutil.rmtree(_SUITE_CACHE, ignore_errors=True)
 
 
 @pytest.fixture
