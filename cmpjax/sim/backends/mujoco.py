@@ -81,12 +81,15 @@ class CPUWorlds:
         return self.failed.shape[0]
 
 
+THREADS_ENV = "CMPJAX_MUJOCO_THREADS"    # default worker count where a caller gives none
+
+
 class MujocoBackend:
     """C MuJoCo batch backend. See the module docstring.
 
     Args:
       scene: backends.common.Scene.
-      n_threads: workers, threads or processes (default: CPU count).
+      n_threads: workers, threads or processes (default: ``$CMPJAX_MUJOCO_THREADS``, else the CPU count).
       max_qvel: divergence bound on ``|qvel|`` [m/s, rad/s].
       parallel: ``"thread"`` (default) or ``"process"``.
     """
@@ -104,7 +107,7 @@ class MujocoBackend:
         self.index = scene.index
         self.substeps = scene.substeps
         self.max_qvel = float(max_qvel)
-        self.n_threads = max(1, int(n_threads or os.cpu_count() or 1))
+        self.n_threads = max(1, int(n_threads or os.environ.get(THREADS_ENV) or os.cpu_count() or 1))
         self.parallel = parallel if self.n_threads > 1 else "thread"
         idx = self.index
         self._loop = mw.LoopIndex(tcp_sites=tuple(int(i) for i in idx.tcp_sites), body_ids=idx.body_ids, body_root=idx.body_root,
