@@ -23,10 +23,10 @@ import pytest
 
 from cmpjax.io import compile_cache
 
-# XLA's CPU compiler recurses deeply on large programs: in four suite runs a worker died inside it
-# (segfaults in compile and in the compilation cache's write, an abort in executable.serialize,
-# in four different tests; with the cache off too), the mark of a stack overflow on the main
-# thread's default 8 MB stack. Raise its limit to 256 MB (checked as the stack grows; a cause not proven).
+# XLA's CPU compiler recurses deeply on large programs, and a worker died inside it in five suite
+# runs (segfaults in compile and in the compilation cache's write, an abort in executable.serialize;
+# docs/results/test_suite.md). A stack overflow on the main thread's 8 MB stack would do that, so
+# its limit is raised to 256 MB (checked as the stack grows). That alone did not stop the crashes.
 _soft, _hard = resource.getrlimit(resource.RLIMIT_STACK)
 _want = 256 << 20
 if _soft != resource.RLIM_INFINITY and _soft < _want:
