@@ -32,12 +32,6 @@ _want = 256 << 20
 if _soft != resource.RLIM_INFINITY and _soft < _want:
     resource.setrlimit(resource.RLIMIT_STACK, (_want if _hard == resource.RLIM_INFINITY else min(_want, _hard), _hard))
 
-# Backends built without a worker count step their worlds on the main thread: every XLA crash above
-# happened in a worker process with an idle MuJoCo thread pool beside the compiling main thread,
-# and the two tiny runs that crashed that way stopped crashing on the main thread (a correlation,
-# not a proven cause). Tests that want threads or processes ask for them.
-os.environ.setdefault("CMPJAX_MUJOCO_THREADS", "1")
-
 # One compilation cache per suite run, shared by the xdist workers (they inherit the variable from
 # the controller, which creates it): the GIPD pipeline tests rerun the same tiny experiment and load
 # its compiled functions instead of compiling them again. Fresh each run, so timings stay cold-start.
