@@ -23,6 +23,8 @@ import pytest
 
 from cmpjax.io import compile_cache
 
+pytest_plugins = ("xdist_crash_rerun",)     # a test whose worker crashed runs once more (see the module)
+
 # XLA's CPU compiler recurses deeply on large programs, and a worker died inside it in five suite
 # runs (segfaults in compile and in the compilation cache's write, an abort in executable.serialize;
 # docs/results/test_suite.md). A stack overflow on the main thread's 8 MB stack would do that, so
@@ -99,7 +101,7 @@ def tiny_run(tmp_path_factory, experiment, args) -> Path:
 # pytest-xdist workers (--dist loadfile) are not left with one long file at the end.
 _LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_dq_cmp_foam.py", "test_sweep.py",
                      "test_gipd_policy.py", "test_sim_backends.py", "test_tasks_shoe.py", "test_tasks_foam.py",
-                     "test_tank_kmp.py", "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
+                     "test_tank_kmp.py", "test_tank_kmp_ring.py", "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
 
 
 def pytest_collection_modifyitems(config, items):
