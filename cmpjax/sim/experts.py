@@ -39,6 +39,7 @@ from cmpjax.sim.tasks import boxflip as _bf
 from cmpjax.sim.tasks import foam as _foam
 from cmpjax.sim.tasks import lego as _lego
 from cmpjax.sim.tasks import mcb as _mcb
+from cmpjax.sim.tasks import peg_hole as _peg
 from cmpjax.sim.tasks import shoe as _shoe
 from cmpjax.sim.types import SimObs
 
@@ -394,6 +395,57 @@ class RingExpert:
 # ------------------------------------------------------------------------------------------------
 # Direct replay
 # ------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------
+# Peg-in-hole expert (uMPC-ART's kinesthetic demonstration)
+# ------------------------------------------------------------------------------------------------
+@struct.dataclass
+class PegExpertState:
+    """phase: 0 align above the hole, 1 insert; ref: (3,) rate-limited reference [m]; target: (3,)
+    the hole top centre it aims at [m]."""
+
+    phase: jnp.ndarray
+    ref: jnp.ndarray
+    target: jnp.ndarray
+
+
+class PegExpert:
+    """Peg-in-hole expert: bring the peg tip ``hover`` m above its target (stiff ``k_align``), then
+    descend at ``v_insert`` with a downward feed-forward force ``f_down`` [N], compliant along z
+    (``k_z``) and laterally (``k_lat``) so the chamfer and the grasp can centre the peg, to
+    ``INSERT_DEPTH`` + 5 mm below the target, and keep pressing there; the tool stays pointing down
+    (``k_rot``). ``init`` aims at the TRUE hole (privileged, from its tracked pose: the
+    demonstrator); ``init_at(obs, goal)`` aims at a given goal, e.g. the known one, which is a
+    blind insertion that fails once the goal error exceeds the chamfer and the clearance."""
+
+    def __init__(self, task, *, v_align=0.05, v_insert=0.02, f_down=4.0, k_z=300.0, k_lat=600.0,
+                 k_align=1500.0, k_rot=60.0, hover=0.003, tol_xy=2e-4):
+        self.task, self.dt = task, task.control_dt
+        self.v_align, self.v_insert, self.f_down = v_align, v_insert, f_down
+        self.k_z, self.k_lat, self.k_align, self.k_rot = k_z, k_lat, k_align, k_rot
+        self.hover, self.tol_xy = hover, tol_xy
+
+    def init(self, obs: SimObs) -> PegExpertState:
+        return self.init_at(obs, obs.body_pos[1])
+
+    def init_at(self, obs: SimObs, goal) -> PegExpertState:
+        return PegExpertState(phase=jnp.asarray(0, jnp.int32), ref=obs.robot.tcp_pos, target=jnp.asarray(goal))
+
+    def step(self, s: PegExpertState, obs: SimObs, wrench):
+        r, top = obs.robot, s.target
+        hover = top + jnp.array([0.0, 0.0, self.hover])
+        aligned = (jnp.linalg.norm(r.tcp_pos[:2] - top[:2]) < self.tol_xy) & (jnp.abs(r.tcp_pos[2] - hover[2]) < 1e-3)
+        phase = jnp.where((s.phase == 0) & aligned, 1, s.phase)
+        bottom = top - jnp.array([0.0, 0.0, _peg.INSERT_DEPTH + 0.005])
+        ref = jnp.where(phase == 0, _toward(s.ref, hover, self.v_align, self.dt),
+                        _toward(jnp.concatenate([top[:2], s.ref[2:]]), bottom, self.v_insert, self.dt))
+        ez = jnp.array([0.0, 0.0, 1.0])
+        K = jnp.where(phase == 0, self.k_align * jnp.eye(3), _aniso_K(ez, self.k_z, self.k_lat))
+        wff = jnp.where(phase == 1, -self.f_down, 0.0) * jnp.concatenate([ez, jnp.zeros(3)])
+        out = impedance.impedance_ref(ref, jnp.asarray(_peg.Q_DOWN, r.tcp_quat.dtype), K, self.k_rot * jnp.eye(3),
+                                      wrench_ff=wff)
+        return s.replace(phase=phase, ref=ref), out
+
+
 @struct.dataclass
 class Recording:
     """A recorded demonstration at the control rate (one world; a batch has a leading (B,) axis).

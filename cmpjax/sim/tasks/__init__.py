@@ -61,6 +61,9 @@ for _spec in (
              "peel a glued shoe sole off with the FR3 holding its tab"),
     TaskSpec("foam", "dq_cmp", "foam:FoamInBox", "FoamExpert", "stiff_foam", "motion",
              "two FR3s bend a stiff foam strip into a U and lower it into a box"),
+    *(TaskSpec(f"peg_{p}", "umpc_art", "peg_hole:PegInHole", "PegExpert", "uncertain", "motion",
+               f"insert a {p[3:]} mm cylinder peg, held in a compliant grasp, into a 0.5 mm clearance hole",
+               scene_args=(p,)) for p in ("cyl8", "cyl12", "cyl16")),
 ):
     TASKS.register(_spec)
 

@@ -1,0 +1,115 @@
+"""The cylinder peg-in-hole scene (cmpjax.sim.tasks.peg_hole): its geometry against MuJoCo's own
+ray casts, and the physics a clearance and a goal error make (the expert's success in both
+conditions, and the do-nothing failure, are in test_task_registry.py)."""
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from cmpjax.sim import experts
+from cmpjax.sim.tasks import peg_hole as ph
+
+
+def _ray(m, d, origin, direction, geomgroup=None, exclude=-1):
+    gid = np.zeros(1, np.int32)
+    dist = mujoco.mj_ray(m, d, np.asarray(origin, float), np.asarray(direction, float), geomgroup, 1, exclude, gid)
+    return dist, int(gid[0])
+
+
+@pytest.mark.parametrize("peg", ["cyl8", "cyl16"])
+def test_hole_and_peg_radii_and_the_chamfer_match_the_design(peg):
+    """Rays from the hole's axis hit its walls at (diameter + clearance) / 2 in every direction (the
+    faces are tangent, so at most 1/cos(pi/8) of that between them), 45 deg chamfer above; rays
+    toward the peg's axis hit its prism within its corners' circle."""
+    task = ph.PegInHole(peg)
+    m = task.model()
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    mujoco.mj_forward(m, d)
+    R = task.hole_radius
+    axis = np.array([ph.HOLE_XY[0], ph.HOLE_XY[1], ph.HOLE_TOP])
+    peg_body = m.body("peg").id
+    for k, ang in enumerate(np.linspace(0.0, 2 * math.pi, 24, endpoint=False)):
+        u = np.array([math.cos(ang), math.sin(ang), 0.0])
+        dist, _ = _ray(m, d, axis - [0, 0, 0.012], u, exclude=peg_body)
+        assert R - 1e-6 <= dist <= R / math.cos(math.pi / ph.HOLE_FACES) + 1e-6, (k, dist, R)
+        if k % 3 == 0:                                   # at a face centre: exactly R, and R + the chamfer's depth above
+            assert abs(dist - R) < 1e-6
+            for z in (0.25e-3, 0.5e-3, 0.75e-3):
+                dz, _ = _ray(m, d, axis - [0, 0, z], u, exclude=peg_body)
+                assert abs(dz - (R + ph.CHAMFER - z)) < 2e-5, (z, dz)
+    # The peg (at the start pose, hanging from its grasp) seen from outside, 2 mm above its tip.
+    adr = [m.jnt_qposadr[m.joint(j).id] for j in ("fr3_joint1", "fr3_joint2", "fr3_joint3", "fr3_joint4",
+                                                   "fr3_joint5", "fr3_joint6", "fr3_joint7")]
+    d.qpos[adr] = task.start_q()
+    mujoco.mj_forward(m, d)
+    tip = d.site_xpos[m.site("tcp").id]
+    for ang in np.linspace(0.0, math.pi, 7):
+        u = np.array([math.cos(ang), math.sin(ang), 0.0])
+        dist, gid = _ray(m, d, tip + [0, 0, 0.002] + 0.05 * u, -u)
+        assert gid == m.geom("peg_geom").id
+        r = 0.05 - dist
+        assert task.diameter / 2 * math.cos(math.pi / (2 * ph.HOLE_FACES)) - 1e-6 <= r <= task.diameter / 2 + 1e-6
+
+
+def test_bad_scene_arguments_are_named():
+    with pytest.raises(ValueError, match="peg must be one of"):
+        ph.PegInHole("cyl10")
+    with pytest.raises(ValueError, match="clearance must be in"):
+        ph.PegInHole("cyl8", clearance=0.01)
+    with pytest.raises(ValueError, match="condition must be one of"):
+        ph.PegInHole("cyl8").sample_physics(jax.random.PRNGKey(0), 1, "hard")
+
+
+def _worlds(task, errors):
+    """Worlds starting 2 mm beside the known goal, the true hole ``errors (n, 2)`` m from it."""
+    phys = task.sample_physics(jax.random.PRNGKey(0), len(errors), "nominal")
+    m = task.model()
+    err = np.asarray(errors, np.float32)
+    bp = np.asarray(phys.model["body_pos"]).copy()
+    bp[:, m.body("hole").id, :2] = np.asarray(ph.HOLE_XY, np.float32) + err
+    return phys.replace(model={"body_pos": jnp.asarray(bp)}, extra={**phys.extra, "goal_error": jnp.asarray(err)})
+
+
+def _blind(task, phys, duration_s=3.0):
+    """The insertion aimed at the known goal (not the true hole)."""
+    ex = experts.PegExpert(task)
+    obs0 = experts.initial_obs(task, "nominal", phys)
+    s0 = jax.vmap(ex.init_at)(obs0, task.known_goal(phys))
+    return experts.run(task, "nominal", phys, ex, state0=s0, duration_s=duration_s)
+
+
+def test_a_goal_error_beyond_the_chamfer_defeats_a_blind_insertion_unless_the_hole_is_loose():
+    """0.5 mm clearance: a blind insertion at the known goal goes in when the goal is right and lands
+    on the hole's top 2.5 mm off (outside the 1 mm chamfer), pressing there (a jam, not a timeout);
+    the same error in a 6 mm clearance hole goes in."""
+    tight = ph.PegInHole("cyl12")
+    res = _blind(tight, _worlds(tight, [[0.0, 0.0], [0.0025, 0.0]]))
+    ok, names = tight.trial_outcomes(res)
+    assert list(ok) == [True, False], names
+    assert names[1] == "jam"
+    assert float(jax.vmap(tight.depth)(res.final_obs)[1]) < 0.002           # stopped at the top face
+    loose = ph.PegInHole("cyl12", clearance=0.006)
+    ok, names = loose.trial_outcomes(_blind(loose, _worlds(loose, [[0.0025, 0.0]])))
+    assert list(ok) == [True], names
+
+
+def test_an_interference_fit_jams_the_expert_and_the_grasp_gives():
+    """A peg 0.3 mm wider than its hole stops on the chamfer although aimed at the true hole (its
+    full-width section where the chamfer narrows to it, 0.15 mm above the chamfer's foot, its own
+    chamfer below that); the push reaches the sensed wrench (the robot feels the hole through the
+    compliant grasp)."""
+    task = ph.PegInHole("cyl12", clearance=-0.0003)
+    phys = _worlds(task, [[0.0, 0.0]])
+    res = experts.run(task, "nominal", phys, experts.PegExpert(task), duration_s=3.0)
+    ok, names = task.trial_outcomes(res)
+    assert names == ["jam"], names
+    depth = float(jax.vmap(task.depth)(res.final_obs)[0])
+    np.testing.assert_allclose(depth, ph.CHAMFER - 0.00015 + ph.PEG_CHAMFER, atol=1e-4)
+    f_contact = float(res.final_obs.contact_force[0, 0])
+    f_sensed = float(res.log.wrench[0, -1, 2])
+    # The normal forces act on the 45 deg chamfer: their vertical part is what the wrist feels.
+    assert f_contact > 3.0 and abs(f_sensed - f_contact / math.sqrt(2.0)) < 0.15 * f_contact, (f_contact, f_sensed)
