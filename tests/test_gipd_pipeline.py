@@ -73,7 +73,10 @@ def test_every_registered_method_trains_and_evaluates(run_dir):
 def test_results_unchanged_by_the_harness_move(run_dir):
     """The same tiny run before the experiment harness (commit e7503e5, dict configs, string
     dispatch; its outputs in tests/data/gipd_tiny_golden.json) and now: the same trained weights
-    and the same per-trial outcomes and trajectories."""
+    and the same per-trial outcomes and trajectories. Bit-identical only on the same CPU model (XLA
+    compiles for the host's instruction set): on another machine the weights agree to about 1e-8
+    and closed-loop rollouts amplify that, one trajectory sum by 1.4e-4 (2026-12-22), hence rtol 1e-3
+    on trajectories; a changed pipeline moves the weights far beyond their 1e-6."""
     import jax
     import numpy as np
     from cmpjax.io import checkpoints
@@ -82,7 +85,7 @@ def test_results_unchanged_by_the_harness_move(run_dir):
     for name, g in golden["eval"].items():
         eps = Episodes.load(run_dir / "data" / name)
         assert eps.success.astype(int).tolist() == g["success"], name
-        np.testing.assert_allclose(float(np.asarray(eps.tcp_pos, np.float64).sum()), g["tcp_pos_sum"], rtol=1e-6)
+        np.testing.assert_allclose(float(np.asarray(eps.tcp_pos, np.float64).sum()), g["tcp_pos_sum"], rtol=1e-3)
     for m, g in golden["weights"].items():
         leaves = [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(
             checkpoints.restore(str(run_dir / "data" / f"policy_{m}"))[0]["variables"])]
