@@ -306,6 +306,7 @@ def test_split_seed_fixes_the_validation_split(run_dir, monkeypatch):
         assert np.array_equal(val_windows(method, train_seed=3), val_windows(method, train_seed=5, split_seed=3))
 
 
+@pytest.mark.slow     # restarts are an option, not the default; about 80 s of the suite's budget
 def test_reuse_data_retrains_with_restarts_until_validation_accepts(run_dir, tmp_path):
     """--reuse-data with another train_seed and select.restarts (DP only), end to end. The data
     stages are copied (same bytes, not rerun) and training starts from another init than the

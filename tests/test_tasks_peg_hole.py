@@ -113,3 +113,34 @@ def test_an_interference_fit_jams_the_expert_and_the_grasp_gives():
     f_sensed = float(res.log.wrench[0, -1, 2])
     # The normal forces act on the 45 deg chamfer: their vertical part is what the wrist feels.
     assert f_contact > 3.0 and abs(f_sensed - f_contact / math.sqrt(2.0)) < 0.15 * f_contact, (f_contact, f_sensed)
+
+
+@pytest.mark.slow
+def test_mjx_matches_mujoco_on_the_chamfer():
+    """The scene on both backends (the Python loop of jitted ticks): the peg starts at the hover
+    point above the known goal, the true hole 0.8 mm off, and slides down the chamfer: same TCP
+    path to 0.1 mm and the same contact force to 1 N (the convex mesh-box contacts of each engine).
+    XLA's fusion off for the deep tree, as in test_tasks_boxflip's FR3 parity test."""
+    from cmpjax.control import impedance
+    from cmpjax.sim import backends, robots, rollout
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
+    task = ph.PegInHole("cyl12")
+    phys = _worlds(task, [[0.0008, 0.0]])
+    m = task.model()
+    adr = [m.jnt_qposadr[m.joint(j).id] for j in robots.FR3_JOINTS]
+    q = robots.solve_ik(m, robots.fr3_info(tool="none"), [ph.HOLE_XY[0], ph.HOLE_XY[1], ph.HOLE_TOP + 0.003],
+                        ph.Q_DOWN, q0=task.start_q())
+    phys = phys.replace(qpos0=phys.qpos0.at[:, np.asarray(adr)].set(jnp.asarray(q, jnp.float32)))
+    ex = experts.PegExpert(task)
+    out = {}
+    for kind in ("mujoco", "mjx"):
+        be = backends.make_backend(kind, task, **({"compiler_options": DEEP_TREE_OPTIONS} if kind == "mjx" else {}))
+        s0 = jax.vmap(ex.init_at)(be.observe(be.reset(phys)), task.known_goal(phys))
+        out[kind] = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), lambda es, p, obs, w, t, k: ex.step(es, obs, w),
+                                    key=jax.random.PRNGKey(0), executor_state0=s0, states_batched=True,
+                                    impedance_params=impedance.impedance_params(task.robot_info, control_dt=task.control_dt),
+                                    duration_s=0.4, scan=False)
+    a, b = out["mujoco"], out["mjx"]
+    assert float(a.log.contact_force[0, -1, 0]) > 1.0                  # on the chamfer
+    np.testing.assert_allclose(np.asarray(b.log.tcp_pos), np.asarray(a.log.tcp_pos), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(b.log.contact_force), np.asarray(a.log.contact_force), atol=1.0)
