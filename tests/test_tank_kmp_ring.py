@@ -156,6 +156,7 @@ def test_mjx_matches_mujoco_grasping_lifting_and_pushed():
     lifts it while an operator pushes the forearm up: same TCP and ring paths and sensed wrench."""
     from cmpjax.control import impedance
     from cmpjax.sim import backends, experts, robots, rollout
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
     task = br.BearingRing()
     m = task.model("changed")
     phys = task.with_grip(task.sample_physics(jax.random.PRNGKey(0), 1, "changed"), 0.0, 10.0)
@@ -168,9 +169,9 @@ def test_mjx_matches_mujoco_grasping_lifting_and_pushed():
     g = br.grasp_tcp()
     ex_ = experts.RingExpert(task)
     st = ex_.init_state(np.array([[0.0, 0.1, 0.4]]), np.array([[g, g, g + [0.0, 0.0, 0.05]]]), np.tile(br.Q_DOWN, (1, 3, 1)))
-    out = {}
+    out, opts = {}, {"mujoco": {}, "mjx": {"compiler_options": DEEP_TREE_OPTIONS}}   # fusion off: the deep tree
     for kind in ("mujoco", "mjx"):
-        be = backends.make_backend(kind, task, "changed")
+        be = backends.make_backend(kind, task, "changed", **opts[kind])
         out[kind] = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), lambda es, p, obs, w, t, k: ex_.step(es, obs, w),
                                     key=jax.random.PRNGKey(0), executor_state0=st, states_batched=True,
                                     impedance_params=impedance.impedance_params(task.robot_info, control_dt=task.control_dt),

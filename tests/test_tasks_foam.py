@@ -129,13 +129,14 @@ def test_mjx_matches_mujoco_while_bending():
     welds and springs at work; the Python loop of jitted ticks, which compiles far faster than one
     scanned episode on a CPU): same TCP paths to tens of um, same per-arm wrench to 0.05 N."""
     from cmpjax.sim import backends
+    from cmpjax.sim.backends.mjx import DEEP_TREE_OPTIONS
     task = get_task("foam")
     phys = task.physics_at(*(a[None] for a in task.nominal_start()))
     expert = experts.get_expert(task)
     ip = impedance.impedance_params_per_arm(task.robot_infos, control_dt=task.control_dt)
-    out = {}
+    out, opts = {}, {"mujoco": {}, "mjx": {"compiler_options": DEEP_TREE_OPTIONS}}   # fusion off: the deep tree
     for kind in ("mujoco", "mjx"):
-        be = backends.make_backend(kind, task)
+        be = backends.make_backend(kind, task, **opts[kind])
         s0 = jax.vmap(expert.init)(be.observe(be.reset(phys)))
         out[kind] = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()),
                                     lambda es, plan, obs, w, t, k: expert.step(es, obs, w), key=jax.random.PRNGKey(0),

@@ -132,9 +132,9 @@ def test_mjx_matches_mujoco_on_the_chamfer():
                         ph.Q_DOWN, q0=task.start_q())
     phys = phys.replace(qpos0=phys.qpos0.at[:, np.asarray(adr)].set(jnp.asarray(q, jnp.float32)))
     ex = experts.PegExpert(task)
-    out = {}
+    out, opts = {}, {"mujoco": {}, "mjx": {"compiler_options": DEEP_TREE_OPTIONS}}   # fusion off: the deep tree
     for kind in ("mujoco", "mjx"):
-        be = backends.make_backend(kind, task, **({"compiler_options": DEEP_TREE_OPTIONS} if kind == "mjx" else {}))
+        be = backends.make_backend(kind, task, **opts[kind])
         s0 = jax.vmap(ex.init_at)(be.observe(be.reset(phys)), task.known_goal(phys))
         out[kind] = rollout.rollout(be, task, phys, lambda ps, o, k: (ps, ()), lambda es, p, obs, w, t, k: ex.step(es, obs, w),
                                     key=jax.random.PRNGKey(0), executor_state0=s0, states_batched=True,
