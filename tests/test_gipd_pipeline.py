@@ -6,7 +6,6 @@ every output the README promises is written and well-formed, that resuming reuse
 and that bad input fails with a clear error.
 """
 import json
-import os
 import re
 from pathlib import Path
 
