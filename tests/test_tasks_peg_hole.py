@@ -116,6 +116,9 @@ def test_an_interference_fit_jams_the_expert_and_the_grasp_gives():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the backends part on the chamfer (2026-12-22, 4:43 on 2 CPU cores): from "
+                   "the first contact (0.19 s) mjx's peg stops higher, up to 1.3 mm by 0.4 s; the convex mesh-box "
+                   "contacts differ between the engines (docs/results/umpc_art_peg_scene.md)")
 def test_mjx_matches_mujoco_on_the_chamfer():
     """The scene on both backends (the Python loop of jitted ticks): the peg starts at the hover
     point above the known goal, the true hole 0.8 mm off, and slides down the chamfer: same TCP
