@@ -6,8 +6,8 @@ For each peg and condition, N worlds as one batch per controller (C engine):
 * ``blind``: the same insertion aimed at the KNOWN goal (what a method without search is told);
 * ``hold``: do nothing.
 
-Reports successes k/N, the outcome counts and closed-loop trials per second (compile included in
-``first_s``). Prints ONE JSON object.
+Reports successes k/N, the outcome counts and each batch's wall time ``wall_s`` (its compile
+included). Prints ONE JSON object.
 
     python benchmarks/measure_peg_scene.py [--n 16] [--pegs cyl8,cyl12,cyl16] [--seed 0]
 """

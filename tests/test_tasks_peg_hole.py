@@ -65,13 +65,13 @@ def test_bad_scene_arguments_are_named():
 
 
 def _worlds(task, errors):
-    """Worlds starting 2 mm beside the known goal, the true hole ``errors (n, 2)`` m from it."""
+    """Nominal worlds (random starts around the known goal) with the true hole ``errors (n, 2)`` m from it."""
     phys = task.sample_physics(jax.random.PRNGKey(0), len(errors), "nominal")
     m = task.model()
     err = np.asarray(errors, np.float32)
     bp = np.asarray(phys.model["body_pos"]).copy()
     bp[:, m.body("hole").id, :2] = np.asarray(ph.HOLE_XY, np.float32) + err
-    return phys.replace(model={"body_pos": jnp.asarray(bp)}, extra={**phys.extra, "goal_error": jnp.asarray(err)})
+    return phys.replace(model={"body_pos": jnp.asarray(bp)})
 
 
 def _blind(task, phys, duration_s=3.0):

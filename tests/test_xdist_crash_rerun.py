@@ -16,7 +16,7 @@ from pathlib import Path
 def test_before():
     pass
 
-def test_crashes(tmp_path_factory):
+def test_crashes():
     mark = Path({mark!r})
     runs = int(mark.read_text()) if mark.exists() else 0
     mark.write_text(str(runs + 1))

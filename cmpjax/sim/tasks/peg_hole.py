@@ -26,7 +26,8 @@ from the known hole centre. ``known_goal(physics)`` is what a method is told; th
 tracked (``SimObs.body_pos[1]``) for the expert and the success test only.
 
 Success (:meth:`success`): the peg tip is ``INSERT_DEPTH`` below the hole's top, inside the hole
-(within the clearance plus 1 mm of its axis), and the contact force never exceeded ``FORCE_LIMIT``.
+(within the clearance plus 1 mm of its axis), and the contact force, low-passed over ``FORCE_TAU``,
+never exceeded ``FORCE_LIMIT``.
 :meth:`trial_outcomes` names the failure: ``force_limit``, ``jam`` (in contact with the hole, pushed
 and not inserted at the end), ``timeout`` (anything else) or the world's failure reason.
 """
@@ -232,7 +233,7 @@ class PegInHole(Task):
         f = jnp.float32
         return PhysicsParams(qpos0=jnp.asarray(qpos, f), qvel0=jnp.zeros((n_worlds, m.nv), f),
                              model={"body_pos": jnp.asarray(body_pos, f)},
-                             extra={"goal": jnp.asarray(goal, f), "goal_error": jnp.asarray(err, f)})
+                             extra={"goal": jnp.asarray(goal, f)})
 
     @staticmethod
     def known_goal(physics: PhysicsParams) -> jnp.ndarray:
