@@ -122,3 +122,18 @@ def test_scan_and_vmap_match_loop(params):
     final, stages = jax.jit(jax.vmap(rollout))(goals)
     np.testing.assert_array_equal(final, [S.ABORT, S.ABORT])
     np.testing.assert_array_equal(stages[0, :n], loop_stages)
+
+
+def test_without_alignment_check_and_with_relative_insertion_goal(params):
+    """``check_alignment=False`` (the CIC/MPC/MPVIC baselines): EXPLORE goes to INSERT when it ends,
+    without DETECT, whatever the classifier says. ``insert_offset``: the insertion ends at the pose
+    where it started plus the offset, not at the learned goal."""
+    off = jnp.array([0.0, 0.0, -0.03])
+    p = params.replace(check_alignment=False, insert_offset=off)
+    st, stages, outs = _run(p, lambda stage, att: -1, n_ticks=2000)
+    assert _sequence(stages) == [S.ALIGN, S.EXPLORE, S.INSERT]
+    assert int(st.stage) == S.DONE
+    start = next(o.p_ref for o, s in zip(outs, stages) if s == S.INSERT)   # first insertion reference
+    np.testing.assert_allclose(np.asarray(st.insert_goal), np.asarray(start) + np.asarray(off), atol=2e-3)
+    np.testing.assert_allclose(np.asarray(outs[-1].p_ref), np.asarray(st.insert_goal), atol=2e-3)
+    assert abs(float(st.insert_goal[2]) - float(params.insert.pose.position.goal[2])) > 0.01

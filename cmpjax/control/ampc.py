@@ -281,6 +281,10 @@ class Params:
       tau_max: ``(n,)`` torque limits (Nm), enforced by clamping.
       gravity_offset: ``u_ref`` = gravity torque at ``q_d`` if true, else 0.
       solver: :class:`cmpjax.control.ilqr.ILQRParams`.
+      w_task: optional ``(6,)`` task-space weights: adds ``||J(q_d) (q - q_d)||^2_diag(w_task)`` to
+        the tracking cost (Q and Q_f), the joint error seen as a TCP error (m, rad) to first order,
+        so the tracking is stiff in the task's directions rather than per joint (then ``w_q`` is
+        the postural part).
     """
 
     model: ArmModel = struct.field(pytree_node=False)
@@ -296,6 +300,7 @@ class Params:
     w_limit: float = 1e3
     gravity_offset: bool = struct.field(pytree_node=False, default=True)
     solver: ilqr.ILQRParams = struct.field(default_factory=lambda: ilqr.ILQRParams(max_iter=5))
+    w_task: jnp.ndarray | None = None
 
 
 def _cim_wrench(p, R, J, qd, ref: StepReference):
@@ -340,7 +345,10 @@ def mpc_problem(params: Params) -> ilqr.Problem:
 
     def tracking(x, ref):
         e = x - jnp.concatenate([ref.q_d, ref.qd_d])
-        return (jnp.concatenate([params.w_q, params.w_qd]) * e ** 2).sum()
+        cost = (jnp.concatenate([params.w_q, params.w_qd]) * e ** 2).sum()
+        if params.w_task is not None:
+            cost = cost + (params.w_task * (model.jacobian(ref.q_d) @ e[:n]) ** 2).sum()
+        return cost
 
     def stage_cost(x, u, ref):
         return tracking(x, ref) + (params.w_u * (u - ref.u_ref) ** 2).sum() + limit_penalty(x)

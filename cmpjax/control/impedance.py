@@ -205,8 +205,19 @@ def impedance_torque(params: ImpedanceParams, state: RobotState, ref: ImpedanceR
     Nt = jnp.eye(n, dtype=J.dtype) - J.T @ cholesky.spd_solve(JJt, J)
     tau_null = Nt @ (params.null_stiffness * (params.q_null - st.q) - params.null_damping * st.qd)
     tau = tau_task + tau_null + params.bias_comp * st.bias
-    hold = jnp.where(valid_state, st.bias - params.hold_damping * st.qd, 0.0)
-    tau = jnp.where(valid, tau, hold)
+    tau = jnp.where(valid, tau, safe_hold(params, state))
+    return limit_torque(params, tau, tau_prev)
+
+
+def safe_hold(params: ImpedanceParams, state: RobotState) -> jnp.ndarray:
+    """(n,) safe-hold torque ``bias - hold_damping * qd``; zero if the state is not finite."""
+    st = _clean(state)
+    return jnp.where(_all_finite(state), st.bias - params.hold_damping * st.qd, 0.0)
+
+
+def limit_torque(params: ImpedanceParams, tau, tau_prev=None) -> jnp.ndarray:
+    """``tau (n,)`` through the rate limit ``|tau - tau_prev| <= dtau_max * control_dt`` (skipped
+    when ``tau_prev`` is None; a non-finite ``tau_prev`` counts as 0) and the torque limits."""
     if tau_prev is not None:
         tau_prev = jnp.where(jnp.isfinite(tau_prev), tau_prev, 0.0)
         step = params.dtau_max * params.control_dt

@@ -25,6 +25,8 @@ all are constructor arguments.
 """
 from __future__ import annotations
 
+import functools
+
 import math
 
 import jax
@@ -568,16 +570,24 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
         obs0 = be.observe(be.reset(physics))
         state0 = jax.vmap(controller.init)(obs0)
 
-    def policy_fn(ps, obs, k):
-        return ps, ()
-
-    def executor_fn(es, plan, obs, wrench, t_plan, k):
-        return controller.step(es, obs, wrench)
-
     ip = impedance.impedance_params_per_arm(task.robot_infos, control_dt=task.control_dt)
-    return rollout.rollout(be, task, physics, policy_fn, executor_fn, key=jax.random.PRNGKey(0) if key is None else key,
+    return rollout.rollout(be, task, physics, _no_policy, _executor_for(controller),
+                           key=jax.random.PRNGKey(0) if key is None else key,
                            impedance_params=ip, policy_state0=jnp.zeros((B,)), executor_state0=state0,
                            states_batched=True, duration_s=duration_s, log_every=1)
+
+
+def _no_policy(ps, obs, k):
+    return ps, ()
+
+
+@functools.lru_cache(maxsize=64)
+def _executor_for(controller):
+    """The rollout executor of ``controller``, one function object per controller, so that
+    repeated :func:`run` calls with the same controller reuse the rollout's compiled tick."""
+    def executor_fn(es, plan, obs, wrench, t_plan, k):
+        return controller.step(es, obs, wrench)
+    return executor_fn
 
 
 def get_expert(task, **kwargs):

@@ -19,6 +19,12 @@ ART learned only the aligned pattern; else that label); exploration and detectio
 ``-n_d`` in ``retreat_duration`` s (linear in time). During EXPLORE/DETECT/RETREAT the pose
 reference is the pose held at the end of the alignment wDMP (offset by the retreat), and the
 stage wrench is the alignment wDMP's last wrench plus the jiggling force.
+
+Baselines without an alignment check (``check_alignment=False``: CIC, MPC, MPVIC of uMPC-ART Sec. 4) go from
+EXPLORE to INSERT when ``explore_duration`` ends (0: straight from the alignment wDMP). With
+``insert_offset`` given, the insertion wDMP's goal is the pose where the insertion starts plus that
+offset (the demonstration's insertion displacement), so an insertion found off the estimated goal
+by the exploration goes down where it was found; else it is the learned goal.
 """
 from __future__ import annotations
 
@@ -73,13 +79,16 @@ class Params:
     max_retries: int = 1
     retreat_distance: float = 0.01
     retreat_duration: float = 1.0
+    check_alignment: bool = True
+    insert_offset: jnp.ndarray | None = None
 
 
 @struct.dataclass
 class State:
     """``stage`` int32, ``t_stage`` s in the stage, ``t`` s since start, ``attempt`` (0 = first),
-    ``n_aligned`` consecutive aligned frames, ``dmp`` the active stage wDMP state, and the held
-    pose/wrench ``p_hold (3,), q_hold (4,), w_hold (6,)``."""
+    ``n_aligned`` consecutive aligned frames, ``dmp`` the active stage wDMP state, the held
+    pose/wrench ``p_hold (3,), q_hold (4,), w_hold (6,)`` and the insertion wDMP's goal
+    ``insert_goal (3,)`` (set when the insertion starts, see ``Params.insert_offset``)."""
 
     stage: jnp.ndarray
     t_stage: jnp.ndarray
@@ -90,6 +99,7 @@ class State:
     p_hold: jnp.ndarray
     q_hold: jnp.ndarray
     w_hold: jnp.ndarray
+    insert_goal: jnp.ndarray
 
 
 @struct.dataclass
@@ -119,6 +129,10 @@ def _where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
+def _with_goal(w: wrench_dmp.WDMPParams, goal) -> wrench_dmp.WDMPParams:
+    return w.replace(pose=w.pose.replace(position=w.pose.position.replace(goal=goal)))
+
+
 def init(params: Params, p0, q0, wrench0=None) -> State:
     """Start the alignment wDMP at the measured EE pose ``p0 (3,), q0 (4,)``."""
     p0, q0 = trailing("p0", p0, (3,)), trailing("q0", q0, (4,))
@@ -127,7 +141,7 @@ def init(params: Params, p0, q0, wrench0=None) -> State:
     z = jnp.zeros((), jnp.int32)
     return State(stage=jnp.asarray(Stage.ALIGN, jnp.int32), t_stage=jnp.zeros((), p0.dtype),
                        t=jnp.zeros((), p0.dtype), attempt=z, n_aligned=z, dmp=d, p_hold=d.pose.p,
-                       q_hold=d.pose.q, w_hold=d.wrench.y)
+                       q_hold=d.pose.q, w_hold=d.wrench.y, insert_goal=params.insert.pose.position.goal)
 
 
 def is_aligned(params: Params, label) -> jnp.ndarray:
@@ -145,7 +159,8 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
     t_st = state.t_stage + dt
 
     # Active wDMP (ALIGN or INSERT) advances; others keep it frozen.
-    dmp_params = _where(S == Stage.INSERT, params.insert, params.align)
+    insert = _with_goal(params.insert, state.insert_goal)
+    dmp_params = _where(S == Stage.INSERT, insert, params.align)
     dmp_new, (p_dmp, q_dmp, w_dmp) = wrench_dmp.step(cfg, dmp_params, state.dmp, dt)
     running = (S == Stage.ALIGN) | (S == Stage.INSERT)
     dmp_state = _where(running, dmp_new, state.dmp)
@@ -161,7 +176,8 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
 
     nxt = S
     nxt = jnp.where((S == Stage.ALIGN) & dmp_done, Stage.EXPLORE, nxt)
-    nxt = jnp.where((S == Stage.EXPLORE) & (t_st >= params.explore_duration), Stage.DETECT, nxt)
+    explored = (S == Stage.EXPLORE) & (t_st >= params.explore_duration)
+    nxt = jnp.where(explored, jnp.where(params.check_alignment, Stage.DETECT, Stage.INSERT), nxt)
     nxt = jnp.where(confirm, Stage.INSERT, nxt)
     nxt = jnp.where(detect_timeout, jnp.where(retry, Stage.RETREAT, Stage.ABORT), nxt)
     nxt = jnp.where(retreat_done, Stage.ALIGN, nxt)
@@ -177,7 +193,10 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
 
     # Start a new wDMP on entering ALIGN (retry) or INSERT, from the measured pose.
     w_start = jnp.where(nxt == Stage.INSERT, w_hold, state.w_hold)
-    start_params = _where(nxt == Stage.INSERT, params.insert, params.align)
+    enter_insert = changed & (nxt == Stage.INSERT)
+    insert_goal = state.insert_goal if params.insert_offset is None else jnp.where(
+        enter_insert, p_ee + params.insert_offset, state.insert_goal)
+    start_params = _where(nxt == Stage.INSERT, _with_goal(params.insert, insert_goal), params.align)
     fresh = wrench_dmp.init(cfg, start_params, p_ee, q_ee, w_start)
     enter_dmp = changed & ((nxt == Stage.ALIGN) | (nxt == Stage.INSERT))
     dmp_state = _where(enter_dmp, fresh, dmp_state)
@@ -201,5 +220,5 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
 
     new = State(stage=nxt, t_stage=jnp.where(changed, 0.0, t_st).astype(state.t_stage.dtype), t=t_abs,
                       attempt=state.attempt + retry.astype(jnp.int32), n_aligned=jnp.where(changed, 0, n_al),
-                      dmp=dmp_state, p_hold=p_hold, q_hold=q_hold, w_hold=w_hold)
+                      dmp=dmp_state, p_hold=p_hold, q_hold=q_hold, w_hold=w_hold, insert_goal=insert_goal)
     return new, Outputs(p_ref=p_ref, q_ref=q_ref, wrench=w_ref, n_d=n_d, stage=S, transition=changed)
