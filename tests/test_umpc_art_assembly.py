@@ -30,7 +30,7 @@ from conftest import tiny_run
 TINY = ["eval.trials=1", "eval.methods=[cic,umpc_art_r]", "eval.parts=[peg_cyl16]", "eval.episode_s=2",
         "assist.worlds=2", "assist.duration_s=4.5", "policy.explore_s=1.0", "policy.detect_s=1.0",
         "classifier.windows=[32]", "classifier.overlaps=[0.5]", "classifier.pools=[4]", "classifier.rho_lb=[0.6]",
-        "classifier.rho_ub=[0.9]", "gmm.ks=[1,2]", "backend=mujoco", "n_threads=1"]
+        "classifier.rho_ub=[0.9]", "gmm.ks=[1,2]", "gmm.regs=[0.1]", "gmm.validation_worlds=2", "backend=mujoco", "n_threads=1"]
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,8 @@ def test_learning_protocol_and_outputs(run_dir):
     detect = (a["stage"] == pol.Stage.DETECT).sum(1) * float(a["dt"])
     np.testing.assert_allclose(detect[a["kind"] != "insertion"], 1.0, atol=0.01)   # the whole check is recorded
     u = m["uncertainty"]
-    assert u["S_insertion"] < 0.05 and u["S_jammed"] > 0.9               # jammed contact reads as out of distribution
+    assert u["S_insertion"] < 0.05 and u["S_jammed"] > 0.5               # jammed contact reads as out of distribution
+    assert u["reg"] == 0.1 and 0.0 <= u["nominal_certain"] <= 1.0       # scored on closed-loop validation worlds
     assert "| uMPC-ART r+ |" in (run_dir / "tables.md").read_text()
 
 

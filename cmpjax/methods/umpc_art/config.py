@@ -84,7 +84,8 @@ class ClassifierConfig:
 @dataclass(frozen=True)
 class GMMConfig:
     ks: tuple[int, ...] = (1, 2, 3, 4)   # components, chosen by BIC
-    regs: tuple[float, ...] = (1e-3, 1e-2, 0.1, 0.3)   # covariance floors (standardised z), chosen on held-out runs
+    regs: tuple[float, ...] = (0.01, 0.1, 1.0)   # covariance floors (standardised z), chosen on validation worlds
+    validation_worlds: int = 6           # closed-loop validation worlds per candidate floor
     eps: float = 1e-3                    # eq. 22's epsilon
 
 
@@ -133,7 +134,8 @@ class UMPCARTConfig:
                             ("demo.n_basis", self.demo.n_basis, 2), ("mpc.horizon", self.mpc.horizon, 1),
                             ("mpc.every", self.mpc.every, 1), ("mpc.iterations", self.mpc.iterations, 1),
                             ("policy.n_confirm", self.policy.n_confirm, 1),
-                            ("classifier.median_width", self.classifier.median_width, 1)):
+                            ("classifier.median_width", self.classifier.median_width, 1),
+                            ("gmm.validation_worlds", self.gmm.validation_worlds, 1)):
             if v < lo:
                 raise ConfigError(f"config key {name!r} must be >= {lo}, got {v}")
         for name, v in (("mpc.dt", self.mpc.dt), ("eval.episode_s", self.eval.episode_s),

@@ -18,8 +18,8 @@
    training streams' spectral features; :func:`grid_search` picks window, overlap, pool size and
    vigilances on validation streams (aligned recognised, jammed rejected; Sec. 4, Fig. 5).
 4. **Uncertainty** (:func:`select_uncertainty`): GMM on the standardised ``z`` (K by BIC; its
-   covariance floor chosen on held-out nominal runs and the jammed runs) and the chi-square-shell
-   calibration of eq. 22. The assistive runs use uMPC-ART's stiffness at ``S = 0``
+   covariance floor chosen on closed-loop validation worlds and the jammed runs) and the
+   chi-square-shell calibration of eq. 22. The assistive runs use uMPC-ART's stiffness at ``S = 0``
    (``K_max``), what it does when certain, so a nominal evaluation run sees the data it was fitted on.
 """
 from __future__ import annotations
@@ -154,18 +154,18 @@ def fit_uncertainty(key, Z, ks: Sequence[int] = (1, 2, 3, 4), eps: float = 1e-3,
                "center": float(calib.center), "slope": float(calib.slope)}
 
 
-def select_uncertainty(key, Z_train, Z_nominal, Z_jammed, regs: Sequence[float], **kw):
-    """:func:`fit_uncertainty` on ``Z_train`` for every covariance floor in ``regs``, scored on
-    held-out nominal data ``Z_nominal`` (fraction with ``S < 1/2``) and jammed contact ``Z_jammed``
-    (fraction with ``S > 1/2``); the best mean of the two wins. Returns ``(Uncertainty, rows)``,
-    best first. (The GMM fits the nominal runs it saw very tightly; the floor decides how far a
-    nominal run from another start may stray before it reads as uncertain.)"""
+def select_uncertainty(key, Z_train, Z_jammed, regs: Sequence[float], validate, **kw):
+    """:func:`fit_uncertainty` on nominal data ``Z_train`` for every covariance floor in ``regs``,
+    each scored by ``validate(u) -> fraction of closed-loop validation ticks with S < 1/2`` (the
+    model in the loop: the compliance and the retraction react to S, so held-out recordings made
+    without it overrate it) and by the fraction of jammed contact ``Z_jammed`` with ``S > 1/2``;
+    the best mean of the two wins. Returns ``(Uncertainty, rows)``, best first."""
     rows, best = [], None
     for reg in regs:
         u, info = fit_uncertainty(key, Z_train, reg=float(reg), **kw)
         sc = jax.jit(jax.vmap(lambda z: cl_score(u, z)))
-        nom = float(np.mean(np.asarray(sc(jnp.asarray(Z_nominal))) < 0.5))
         jam = float(np.mean(np.asarray(sc(jnp.asarray(Z_jammed))) > 0.5)) if len(Z_jammed) else float("nan")
+        nom = float(validate(u))
         row = {**info, "nominal_certain": nom, "jammed_uncertain": jam, "balanced": 0.5 * (nom + np.nan_to_num(jam))}
         rows.append(row)
         if best is None or row["balanced"] > best[1]["balanced"]:

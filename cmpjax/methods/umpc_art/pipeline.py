@@ -9,7 +9,8 @@
     classifier      the grid search of Sec. 4 (features and vigilances) on the assist streams:
                     DDVFA trained on half the aligned streams, scored on the other half and the jammed
     uncertainty     GMM (K by BIC) on the nominal reproductions' ``z = [e_x, edot_x, lambda_m]`` and
-                    its chi-square-shell calibration (eqs. 19-22)
+                    its chi-square-shell calibration (eqs. 19-22); the covariance floor chosen on
+                    closed-loop validation worlds
     eval_<part>     every method x ``eval.trials`` worlds of ``eval.condition`` on one part, ONE batch,
                     the same worlds for every method (paired): success and failure reason, completion
                     time, retrievals, contact forces (Tables 1-3, Figs. 7-8)
@@ -274,24 +275,37 @@ def stage_classifier(ctx: Context) -> dict:
 
 
 def stage_uncertainty(ctx: Context) -> dict:
-    """GMM and calibration on the first half of the insertion runs (every tick: the nominal
-    reproduction, so that every stage of a nominal run is in distribution, not only the
-    insertion's), its covariance floor chosen on the other half (held-out nominal) and the jammed
-    runs' contact stages (which should read as uncertain)."""
+    """GMM and calibration on the insertion runs (every tick: the nominal reproduction, so that
+    every stage of a nominal run is in distribution, not only the insertion's). Its covariance
+    floor is chosen on ``gmm.validation_worlds`` fresh worlds (their own key, never the evaluation
+    worlds) run through uMPC-ART r+'s loop with each candidate model: the fraction of their
+    alignment ticks it scores certain, against the fraction of the jammed runs' contact it scores
+    uncertain (:func:`learning.select_uncertainty`)."""
     cfg = ctx.cfg
     d = load_npz(ctx.path("assist.npz"))
-    idx = np.nonzero(d["kind"] == "insertion")[0]
-    half = max(1, len(idx) // 2)
+    ins = d["kind"] == "insertion"
     z = d["z"]
     jam = (d["kind"] == "jammed")[:, None] & np.isin(d["stage"], [pol.Stage.EXPLORE, pol.Stage.DETECT])
-    u, rows = learning.select_uncertainty(ctx.key_for("gmm"), z[idx[:half]].reshape(-1, z.shape[-1]),
-                                          z[idx[half:]].reshape(-1, z.shape[-1]), z[jam], cfg.gmm.regs,
-                                          ks=cfg.gmm.ks, eps=cfg.gmm.eps)
+    part, V = cfg.train_part, cfg.gmm.validation_worlds
+    task = get_task(part)
+    phys = task.sample_physics(ctx.key_for("gmm_validation"), V, cfg.eval.condition)
+    knobs = stack_knobs([METHODS.get("umpc_art_r").load_impl().knobs(cfg)] * V)
+    align_s = float(load_npz(ctx.path("demo.npz"))["boundary"]) * task.control_dt
+    skill = ctx.skill(part, trained=False).replace(classifier=load_classifier(ctx.path("classifier.npz")))
+
+    def validate(u):
+        res, _ = ctx.run("gmm_validation", part, cfg.eval.condition, phys, knobs, skill.replace(uncertainty=u),
+                         align_s, rollout.log_every_for(task, cfg.log_hz))
+        S, stage = np.asarray(res.log.aux["S"]), np.asarray(res.log.aux["stage"])
+        return float(np.mean(S[stage == pol.Stage.ALIGN] < 0.5))
+
+    u, rows = learning.select_uncertainty(ctx.key_for("gmm"), z[ins].reshape(-1, z.shape[-1]), z[jam], cfg.gmm.regs,
+                                          validate, ks=cfg.gmm.ks, eps=cfg.gmm.eps)
     save_uncertainty(ctx.path("uncertainty.npz"), u)
     sc = jax.jit(jax.vmap(lambda v: cl.score(u, v)))
-    insert = (d["stage"][idx[half:]] == pol.Stage.INSERT)
-    return {**rows[0], "samples": int(half * z.shape[1]), "regs": rows,
-            "S_insertion": float(np.median(np.asarray(sc(jnp.asarray(z[idx[half:]][insert]))))),
+    insert = d["stage"][ins] == pol.Stage.INSERT
+    return {**rows[0], "samples": int(ins.sum() * z.shape[1]), "regs": rows,
+            "S_insertion": float(np.median(np.asarray(sc(jnp.asarray(z[ins][insert]))))),
             "S_jammed": float(np.median(np.asarray(sc(jnp.asarray(z[jam]))))) if jam.any() else None}
 
 

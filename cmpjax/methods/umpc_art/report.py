@@ -30,9 +30,10 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
              f"Classifier (grid search over {clf['grid_points']} points): window {ch['window']}, overlap {ch['overlap']}, "
              f"pool {ch['pool']}, rho_lb {ch['rho_lb']}, rho_ub {ch['rho_ub']}: held-out aligned streams recognised "
              f"{ch['aligned_recognised']:.2f}, jammed rejected {ch['jammed_rejected']:.2f} ({ch['nodes']} nodes). "
-             f"GMM: K = {unc['k']}, covariance floor {unc['reg']:g}; on held-out nominal runs S < 1/2 in "
-             f"{unc['nominal_certain']:.2f} of the ticks (median on their insertions {unc['S_insertion']:.3f}), on "
-             f"jammed contact S > 1/2 in {unc['jammed_uncertain']:.2f}.\n"]
+             f"GMM: K = {unc['k']}, covariance floor {unc['reg']:g} (of {', '.join(f'{r:g}' for r in cfg.gmm.regs)}): "
+             f"S < 1/2 in {unc['nominal_certain']:.2f} of the closed-loop validation worlds' alignment ticks, "
+             f"S > 1/2 in {unc['jammed_uncertain']:.2f} of the jammed runs' contact; median S on the "
+             f"insertions {unc['S_insertion']:.3f}.\n"]
     header = ["Method", *ev]
     parts.append("### Table 1: success per part\n\n" + tables.markdown_table(
         header, [[names[m], *(sc(ev[p]["cells"][m]["success"], ev[p]["cells"][m]["n"]) for p in ev)] for m in methods]) + "\n")
