@@ -165,7 +165,7 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="law must be"):
         cl.make_knobs(mpc=True, law=7, k_lin=(1.0, 2.0), k_ang=(1.0, 1.0), retract=True,
                       explore_s=1.0, check_alignment=True, max_retries=1)
-    with pytest.raises(ValueError, match=r"\(\.\.\., 6\)|6"):       # a wrench stream of 5 channels
+    with pytest.raises(ValueError, match=r"must have shape \(\.\.\., 6\), got \(100, 5\)"):   # 5 channels
         learning.fit_classifier(spectral.SpectralParams(window=32, hop=16), cl.art.DDVFAParams(),
                                 [np.zeros((100, 5), np.float32)])
     with pytest.raises(ValueError, match="as long as one window"):
