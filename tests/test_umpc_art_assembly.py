@@ -110,6 +110,65 @@ def test_controller_model_matches_mujoco(x64):
         np.testing.assert_allclose(model.bias(jnp.asarray(q), jnp.zeros(7)), d.qfrc_bias[:7], atol=1e-6)
 
 
+def test_stage_forces_act_at_the_tcp(x64):
+    """A stage force ``F`` is rendered as ``J^T [F, 0]`` with the TCP Jacobian: MuJoCo's
+    generalised force of ``F`` applied at the TCP point (``mj_applyFT``), on the arm's joints. The
+    paper's ``[F, r_EE x F]`` with the base-frame EE position would add a moment of about
+    ``|r_EE| |F|`` there (what the stage policy and the retraction used to render)."""
+    task = get_task("peg_cyl16")
+    m = task.model("nominal")
+    model = cl.arm_model(m)
+    d = mujoco.MjData(m)
+    site = m.site("tcp").id
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        d.qpos[:] = 0.0
+        d.qpos[:7] = rng.uniform(np.array(robots.FR3_Q_MIN) * 0.5, np.array(robots.FR3_Q_MAX) * 0.5)
+        mujoco.mj_forward(m, d)
+        F = rng.normal(size=3) * 5.0
+        qfrc = np.zeros(m.nv)
+        mujoco.mj_applyFT(m, d, F, np.zeros(3), d.site_xpos[site], m.site_bodyid[site], qfrc)
+        J = np.asarray(model.jacobian(jnp.asarray(d.qpos[:7])))
+        np.testing.assert_allclose(J.T @ np.r_[F, 0.0, 0.0, 0.0], qfrc[:7], atol=1e-9)
+        lever = J.T @ np.r_[F, np.cross(d.site_xpos[site], F)]
+        assert np.abs(lever - qfrc[:7]).max() > 0.1
+
+
+def test_mpc_target_is_an_admittance_across_the_axis():
+    """The MPC's IK target: the reference displaced by ``c (I - n n^T)(F_stage + F_sensed)``, so a
+    free stage force moves it across the axis by ``c F`` and not along it, a balanced contact
+    (the surface pushes back with the stage force) leaves it on the reference, and it stays
+    within ``reach`` of the TCP."""
+    skill = cl.Skill(policy=None, demo_goal=None, mpc=None, compliance=None, classifier=None, uncertainty=None,
+                     reach=0.003, lateral_compliance=5e-4)
+    n = jnp.array([0.0, 0.0, -1.0])
+    p_ref, tcp = jnp.array([0.5, 0.0, 0.05]), jnp.array([0.5, 0.0, 0.05])
+    f = jnp.array([2.0, -1.0, -5.0])
+    got = cl.mpc_target(skill, p_ref, n, f, jnp.zeros(3), tcp)
+    np.testing.assert_allclose(got, p_ref + 5e-4 * np.array([2.0, -1.0, 0.0]), atol=1e-9)
+    np.testing.assert_allclose(cl.mpc_target(skill, p_ref, n, f, -f, tcp), p_ref, atol=1e-9)
+    far = cl.mpc_target(skill, p_ref + jnp.array([0.0, 0.01, 0.0]), n, jnp.zeros(3), jnp.zeros(3), tcp)
+    np.testing.assert_allclose(far, tcp + jnp.array([0.0, 0.003, 0.0]), atol=1e-9)
+    stiff = cl.mpc_target(skill.replace(lateral_compliance=0.0), p_ref, n, f, jnp.zeros(3), tcp)
+    np.testing.assert_allclose(stiff, p_ref, atol=1e-12)
+
+
+def test_check_streams_are_labelled_by_where_the_peg_was():
+    """A stream is aligned when the tip's median depth during the check reaches the chamfer's:
+    in the entrance (aligned), on the surface (jammed), never checked (not aligned)."""
+    from cmpjax.sim.tasks import peg_hole
+    top = np.array([[0.5, 0.0, 0.05]] * 3)
+    T = 10
+    stage = np.full((3, T), pol.Stage.EXPLORE, np.int8)
+    stage[:2, 4:8] = pol.Stage.DETECT
+    z = np.full((3, T), 0.05)
+    z[0, 4:8] = 0.05 - 2 * peg_hole.CHAMFER
+    z[1, 4:8] = 0.05 - 0.2 * peg_hole.CHAMFER
+    z[2] = 0.0                                     # deep, but never in the check
+    pos = np.concatenate([np.full((3, T, 2), 0.5), z[..., None]], -1)
+    np.testing.assert_array_equal(pipeline.entered_during_check(pos, top, stage), [True, False, False])
+
+
 def _robot_state(seed=0, n=7):
     r = np.random.default_rng(seed)
     A = r.normal(size=(n, n))
@@ -172,6 +231,8 @@ def test_bad_input_is_refused():
         learning.fit_classifier(spectral.SpectralParams(window=32, hop=16), cl.art.DDVFAParams(), [np.zeros((10, 6))])
     with pytest.raises(ConfigError, match="PSD"):
         hconfig.parse(UMPCARTConfig, None, ["compliance.k_lin=[500,100]"])
+    with pytest.raises(ConfigError, match="'mpc.lateral_compliance' must be >= 0"):
+        hconfig.parse(UMPCARTConfig, None, ["mpc.lateral_compliance=-1e-4"])
     with pytest.raises(ConfigError, match="not a uMPC-ART"):
         hconfig.parse(UMPCARTConfig, None, ["eval.methods=[dq_cmp]"])
     with pytest.raises(ValueError, match="never reaches"):

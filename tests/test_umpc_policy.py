@@ -24,7 +24,7 @@ def params():
     align, insert = wrench_dmp.fit_stages(cfg, jnp.asarray(p), jnp.asarray(q), jnp.asarray(w), 0.01, [50])
     return pol.Params(dmp_config=cfg, align=align, insert=insert, p_goal=jnp.array([0.4, 0.0, 0.1]),
                       n_d=jnp.array([0.0, 0.0, -1.0]), dt=DT, explore_duration=0.2, detect_duration=0.31,
-                            n_confirm=3, retreat_duration=0.1)
+                      n_confirm=3, retreat_duration=0.1, explore_press=2.0)
 
 
 def _run(params, script, n_ticks=400):
@@ -93,13 +93,15 @@ def test_stage_wrenches_follow_eqs_10_12(params):
     i_det = int(np.flatnonzero(stages == S.DETECT)[4])
     last_align = int(np.flatnonzero(stages[:i_exp] == S.ALIGN)[-1])
     hold_w = outs[last_align].wrench  # wDMP wrench held from the end of the alignment stage
-    for i, fn in ((i_exp, lambda t, p: ex.exploration_force(params.explore, t, params.p_goal, p)),
+    press = 2.0 * np.array([0.0, 0.0, -1.0])  # explore_press along n_d, exploration only
+    for i, fn in ((i_exp, lambda t, p: ex.exploration_force(params.explore, t, params.p_goal, p) + press),
                   (i_det, lambda t, p: ex.alignment_force(params.detect, t, params.n_d))):
         first = int(np.flatnonzero(stages == stages[i])[0])
         t_stage = (i - first) * DT
         p_ee = outs[i - 1].p_ref  # the ideal tracker fed the previous reference
-        F = fn(t_stage, p_ee)
-        np.testing.assert_allclose(outs[i].wrench, hold_w + ex.contact_wrench(p_ee, F), atol=1e-4)
+        F = np.asarray(fn(t_stage, p_ee))
+        # a force at the TCP: no lever-arm torque about the base origin
+        np.testing.assert_allclose(outs[i].wrench, hold_w + np.concatenate([F, np.zeros(3)]), atol=1e-4)
 
 
 def test_scan_and_vmap_match_loop(params):

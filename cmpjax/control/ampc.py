@@ -232,7 +232,11 @@ def adapted_stiffness(params: ComplianceParams, S, n_d) -> jnp.ndarray:
 
 
 def retraction_wrench(params: ComplianceParams, S, n_d, r_ee) -> jnp.ndarray:
-    """``lambda_d,r = [F_dr, r_EE x F_dr]`` ``(..., 6)`` with ``F_dr`` of eq. 25 (eq. 24)."""
+    """``lambda_d,r = [F_dr, r_EE x F_dr]`` ``(..., 6)`` with ``F_dr`` of eq. 25 (eq. 24).
+
+    ``r_ee (..., 3)`` is the EE position relative to the wrench's reference point: the paper's
+    base-frame EE position for a wrench about the base origin (a spatial Jacobian), 0 for a
+    wrench at the TCP, as the CIM of this module (``ArmModel.jacobian`` is the TCP's)."""
     n_d = trailing("n_d", n_d, (3,))
     F = _logistic(params.f_r_min, params.f_r_max, params.alpha_r, params.c_r, jnp.asarray(S)[..., None]) * n_d
     r_ee, F = jnp.broadcast_arrays(trailing("r_ee", r_ee, (3,)), F)
@@ -427,7 +431,7 @@ def make_reference(params: Params, compliance: ComplianceParams, q, p_ref, R_ref
     """
     model = params.model
     q_d, qd_d = differential_ik(model, q, p_ref, R_ref, params.dt, q_min=params.q_min, q_max=params.q_max)
-    K, D, lam = contact_parameters(compliance, S, n_d, p_ref, wrench_stage)
+    K, D, lam = contact_parameters(compliance, S, n_d, jnp.zeros_like(p_ref), wrench_stage)   # at the TCP
     K, D = jnp.broadcast_to(K, lam.shape), jnp.broadcast_to(D, lam.shape)
     if params.gravity_offset:
         u_ref = jax.vmap(lambda qq: model.bias(qq, jnp.zeros_like(qq)))(q_d)

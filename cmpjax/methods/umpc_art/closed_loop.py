@@ -11,7 +11,8 @@ Every control tick, per world (``executor_step``):
    damping ``D = 2 zeta sqrt(K)`` and desired wrench ``lambda_d`` (eqs. 24-25);
 4. every ``mpc_every`` ticks the AMPC (eq. 16, :mod:`cmpjax.control.ampc`) is solved from the
    measured joint state toward joint references by differential IK of the pose reference held
-   over the horizon; its first torque is held until the next solve.
+   over the horizon (displaced across ``n_d`` by the admittance ``Skill.lateral_compliance``);
+   its first torque is held until the next solve.
 
 The contact model in free space (our decision, tested in ``tests/test_umpc_closed_loop.py``): the
 CIM wrench is *rendered by the controller*, ``tau = u_MPC + J^T (K e_x - D J qd + lambda_d)`` at
@@ -140,6 +141,14 @@ class Skill:
       reach: the MPC's joint references are the IK of the pose reference moved at most ``reach``
         [m] from the measured TCP (so the joint-space tracking stays postural and does not press a
         blocked TCP toward an unreachable pose; the CIM sets the contact force).
+      lateral_compliance: [m/N] admittance across the assembly axis: the MPC tracks the pose
+        reference displaced by ``lateral_compliance`` times the stage force plus the sensed contact
+        force, both projected off ``n_d`` (0: none). Eq. 23's stiffness is zero across ``n_d``, so
+        the arm's lateral compliance is the MPC's own; our task-space weights hold the pose to
+        0.1-0.2 mm against the exploration's 6 N, where the paper's soft postural weights let
+        the jiggle move the part over the mating surface. With ``1 / lateral_compliance`` N/m
+        the exploration sweeps its amplitude over that stiffness, and a contact pushes back until
+        the stage force is balanced, not through a position-stiff loop.
       horizon, mpc_every (static): MPC horizon steps, control ticks per MPC solve.
     """
 
@@ -152,6 +161,7 @@ class Skill:
     error_scale: float = 0.002
     reach: float = 0.003
     uncertainty_tau: float = 0.05
+    lateral_compliance: float = 0.0
     horizon: int = struct.field(pytree_node=False, default=5)
     mpc_every: int = struct.field(pytree_node=False, default=2)
 
@@ -238,13 +248,14 @@ def init_states(skill: Skill, knobs: Knobs, p_goal, q0) -> WorldState:
 def policy_params(skill: Skill, ws: WorldState) -> pol.Params:
     """The stage policy of this world: the shared one moved by the world's known goal minus the
     demonstration's (``skill.demo_goal``), with the world's method settings. The exploration's
-    goal (eq. 11) is the assembled pose, the known goal plus the insertion's displacement."""
+    goal (eq. 11) is the known goal itself, the hole's centre on the mating surface, so the
+    probing direction lies in that surface once the part rests on it (Sec. 4: the jiggle excites
+    the EE about the estimated goal in the XY plane)."""
     p, k = skill.policy, ws.knobs
     align = p.align.pose.position
     shift = ws.p_goal - skill.demo_goal
     align_w = p.align.replace(pose=p.align.pose.replace(position=align.replace(goal=align.goal + shift)))
-    depth = jnp.zeros(3) if p.insert_offset is None else p.insert_offset
-    return p.replace(p_goal=ws.p_goal + depth, align=align_w, explore_duration=k.explore_s,
+    return p.replace(p_goal=ws.p_goal, align=align_w, explore_duration=k.explore_s,
                      check_alignment=k.check_alignment, max_retries=k.max_retries)
 
 
@@ -299,6 +310,16 @@ def stiffness(skill: Skill, k: Knobs, S, n_d, e_pos) -> jnp.ndarray:
     return jnp.select([k.law == LAW_POSE_ERROR, k.law == LAW_ISOTROPIC], [K_err, K_iso], K_unc)
 
 
+def mpc_target(skill: Skill, p_ref, n_d, force_stage, force_sensed, tcp_pos) -> jnp.ndarray:
+    """``(3,)`` the position the MPC's joint references are the IK of: the pose reference
+    ``p_ref`` displaced across ``n_d`` by ``skill.lateral_compliance`` times the stage force
+    (applied by the arm, N) plus the sensed contact force (on the arm, N), then moved at most
+    ``skill.reach`` m from the measured ``tcp_pos`` (:class:`Skill`)."""
+    across = jnp.eye(3) - jnp.outer(n_d, n_d)
+    gap = p_ref + skill.lateral_compliance * (across @ (force_stage + force_sensed)) - tcp_pos
+    return tcp_pos + gap * jnp.minimum(1.0, skill.reach / jnp.maximum(jnp.linalg.norm(gap), 1e-12))
+
+
 def executor_step(skill: Skill, ws: WorldState, plan, obs, wrench, t_plan, key):
     """One control tick of one world (module docstring); ``sim.rollout.ParamFn(executor_step, skill)``.
 
@@ -318,16 +339,14 @@ def executor_step(skill: Skill, ws: WorldState, plan, obs, wrench, t_plan, key):
     S = uncertainty.logistic_score(loglik, skill.uncertainty.calib.center, skill.uncertainty.calib.slope)
     K = stiffness(skill, k, S, out.n_d, out.p_ref - r.tcp_pos)
     D = 2.0 * skill.compliance.zeta * jnp.sqrt(K)
-    lam = out.wrench + jnp.where(k.retract, 1.0, 0.0) * ampc.retraction_wrench(skill.compliance, S, out.n_d, r.tcp_pos)
+    lam = out.wrench + jnp.where(k.retract, 1.0, 0.0) * ampc.retraction_wrench(skill.compliance, S, out.n_d, jnp.zeros(3))
 
     H = skill.horizon
     tick = jnp.round(t_plan / params.dt).astype(jnp.int32)
 
     def solve(_):
         R_ref = quaternion.to_matrix(out.q_ref)
-        gap = out.p_ref - r.tcp_pos
-        gap_n = jnp.linalg.norm(gap)
-        p_ik = r.tcp_pos + gap * jnp.minimum(1.0, skill.reach / jnp.maximum(gap_n, 1e-12))
+        p_ik = mpc_target(skill, out.p_ref, out.n_d, lam[:3], wrench[:3], r.tcp_pos)
         ref = ampc.make_reference(skill.mpc, skill.compliance, r.q, jnp.broadcast_to(p_ik, (H, 3)),
                                   jnp.broadcast_to(R_ref, (H, 3, 3)), jnp.broadcast_to(lam, (H, 6)), S, out.n_d)
         ref = ref.replace(K=jnp.broadcast_to(K, (H, 6)), D=jnp.broadcast_to(D, (H, 6)),

@@ -28,6 +28,7 @@ class PolicyConfig:
     explore_amplitude: tuple[float, float, float] = (6.0, 6.0, 4.0)   # N
     explore_frequency: tuple[float, float, float] = (2.7, 5.4, 4.5)   # Hz (Fig. 4)
     explore_delta: float = 0.5
+    explore_press_n: float = 5.0  # N along n_d while exploring (policy.Params.explore_press)
     detect_f_max: float = 10.0    # N, the alignment check's push along n_d
 
 
@@ -44,6 +45,7 @@ class MPCConfig:
     w_qd: float = 1.0
     w_u: float = 1.0e-3
     reach: float = 0.003          # m, see closed_loop.Skill.reach
+    lateral_compliance: float = 5.0e-4   # m/N across the assembly axis (closed_loop.Skill.lateral_compliance)
 
 
 @dataclass(frozen=True)
@@ -135,7 +137,9 @@ class UMPCARTConfig:
                             ("mpc.every", self.mpc.every, 1), ("mpc.iterations", self.mpc.iterations, 1),
                             ("policy.n_confirm", self.policy.n_confirm, 1),
                             ("classifier.median_width", self.classifier.median_width, 1),
-                            ("gmm.validation_worlds", self.gmm.validation_worlds, 1)):
+                            ("gmm.validation_worlds", self.gmm.validation_worlds, 1),
+                            ("mpc.lateral_compliance", self.mpc.lateral_compliance, 0),
+                            ("policy.explore_press_n", self.policy.explore_press_n, 0)):
             if v < lo:
                 raise ConfigError(f"config key {name!r} must be >= {lo}, got {v}")
         for name, v in (("mpc.dt", self.mpc.dt), ("eval.episode_s", self.eval.episode_s),

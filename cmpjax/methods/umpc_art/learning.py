@@ -13,7 +13,8 @@
    alignment is ensured, so every other pattern mismatches). With a constant "aligned" label the
    policy inserts as soon as it can: that nominal reproduction's ``z = [e_x, edot_x, lambda_m]``
    (every stage, so that a nominal run is in distribution throughout) is the GMM's data.
-   The same runs aimed 2-3 mm off the true hole give *jammed* streams for validation.
+   Runs aimed 2-3 mm off the true hole that check where they land (no exploration) give *jammed*
+   streams for validation; every stream is labelled by where the peg really was during the check.
 3. **Classifier** (:func:`fit_classifier`): min-max scaler and DDVFA fitted on the aligned
    training streams' spectral features; :func:`grid_search` picks window, overlap, pool size and
    vigilances on validation streams (aligned recognised, jammed rejected; Sec. 4, Fig. 5).

@@ -4,8 +4,9 @@
                     the true hole: the kinesthetic stand-in, logged at the control rate
     skill           alignment and insertion wDMPs fitted to the segmented demonstration (eqs. 1-9)
     assist          assistive reproductions (oracle goal): alignment checks on the true hole
-                    (aligned streams), aimed 2-3 mm off it (jammed streams), and insertions (the
-                    GMM's data), in one batch
+                    (aligned streams), checks where a run aimed 2-3 mm off it lands, without
+                    exploring (jammed streams; each stream labelled by where the peg really was),
+                    and insertions (the GMM's data), in one batch
     classifier      the grid search of Sec. 4 (features and vigilances) on the assist streams:
                     DDVFA trained on half the aligned streams, scored on the other half and the jammed
     uncertainty     GMM (K by BIC) on the nominal reproductions' ``z = [e_x, edot_x, lambda_m]`` and
@@ -89,14 +90,15 @@ class Context:
         cfg, task = self.cfg, get_task(part)
         align, insert, off, goal = self.stages()
         p = cfg.policy
-        policy = pol.Params(dmp_config=self.dmp_config, align=align, insert=insert, p_goal=goal + off,
+        policy = pol.Params(dmp_config=self.dmp_config, align=align, insert=insert, p_goal=goal,
                             n_d=jnp.asarray(N_D, jnp.float32), dt=task.control_dt, insert_offset=off,
                             explore=exploration.ExplorationParams(amplitude=jnp.asarray(p.explore_amplitude),
                                                                   frequency=jnp.asarray(p.explore_frequency),
                                                                   delta=p.explore_delta),
                             detect=exploration.AlignmentCheckParams(f_max=p.detect_f_max),
                             explore_duration=p.explore_s, detect_duration=p.detect_s, n_confirm=p.n_confirm,
-                            retreat_distance=p.retreat_m, retreat_duration=p.retreat_s)
+                            retreat_distance=p.retreat_m, retreat_duration=p.retreat_s,
+                            explore_press=p.explore_press_n)
         m, n = cfg.mpc, 7
         mpc = ampc.Params(model=cl.arm_model(task.model("nominal")), dt=m.dt, w_q=jnp.full(n, m.w_q),
                           w_qd=jnp.full(n, m.w_qd), w_u=jnp.full(n, m.w_u), q_min=jnp.asarray(robots.FR3_Q_MIN),
@@ -111,6 +113,7 @@ class Context:
             clf, unc = learning.placeholder_models(spectral.SpectralParams(window=32, hop=16, pool=4))
         return cl.Skill(policy=policy, demo_goal=goal, mpc=mpc, compliance=comp, classifier=clf, uncertainty=unc,
                         error_scale=c.mpvic_error_m, reach=m.reach, uncertainty_tau=c.uncertainty_tau,
+                        lateral_compliance=m.lateral_compliance,
                         horizon=m.horizon, mpc_every=m.every)
 
     def run(self, label: str, part: str, condition: str, physics, knobs: cl.Knobs, skill: cl.Skill,
@@ -222,13 +225,15 @@ def stage_skill(ctx: Context) -> dict:
             "insert_offset_mm": (1e3 * np.asarray(off)).round(2).tolist()}
 
 
-def assist_knobs(cfg: UMPCARTConfig, label: int) -> cl.Knobs:
+def assist_knobs(cfg: UMPCARTConfig, label: int, explore: bool = True) -> cl.Knobs:
     """An assistive run: uMPC-ART as it behaves when certain (``S = 0``: stiffness ``K_max``, no
-    retraction; the GMM does not exist yet), exploration and an alignment check fed the constant
-    ``label`` (-1: the whole check runs; 0: it confirms as soon as it can), no retrieval."""
+    retraction; the GMM does not exist yet), exploration (unless not ``explore``: the check then
+    runs where the alignment wDMP ended) and an alignment check fed the constant ``label`` (-1: the
+    whole check runs; 0: it confirms as soon as it can), no retrieval."""
     c = cfg.compliance
     return cl.make_knobs(mpc=True, law=cl.LAW_UNCERTAINTY, k_lin=(c.k_lin[1],) * 2, k_ang=(c.k_ang[1],) * 2,
-                         retract=False, explore_s=cfg.policy.explore_s, check_alignment=True, max_retries=0, label=label)
+                         retract=False, explore_s=cfg.policy.explore_s if explore else 0.0, check_alignment=True,
+                         max_retries=0, label=label)
 
 
 def stage_assist(ctx: Context) -> dict:
@@ -242,7 +247,8 @@ def stage_assist(ctx: Context) -> dict:
     ang = np.asarray(jax.random.uniform(k2, (n,), minval=-np.pi, maxval=np.pi))
     goal = top.copy()
     goal[n:2 * n, :2] += dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-    knobs = stack_knobs([assist_knobs(cfg, -1)] * (2 * n) + [assist_knobs(cfg, 0)] * n)
+    knobs = stack_knobs([assist_knobs(cfg, -1)] * n + [assist_knobs(cfg, -1, explore=False)] * n
+                        + [assist_knobs(cfg, 0)] * n)
     res, wall = ctx.run("assist", part, "nominal", with_goal(phys, goal), knobs, ctx.skill(part, trained=False),
                         cfg.assist.duration_s, log_every=1)
     lg = res.log
@@ -250,21 +256,37 @@ def stage_assist(ctx: Context) -> dict:
                                            lg.wrench), np.float32)
     ok, names = task.trial_outcomes(res)
     stage = np.asarray(lg.aux["stage"], np.int8)
+    in_hole = entered_during_check(np.asarray(lg.tcp_pos), top, stage)
     atomic_savez(ctx.path("assist.npz"), wrench=np.asarray(lg.wrench, np.float32), stage=stage, z=z,
-                 kind=np.repeat(ASSIST_KINDS, n), success=ok, outcome=np.array(names), dt=task.control_dt)
+                 kind=np.repeat(ASSIST_KINDS, n), in_hole=in_hole, success=ok, outcome=np.array(names),
+                 dt=task.control_dt)
     detect = lambda s: float(np.mean([(st == pol.Stage.DETECT).sum() * task.control_dt for st in stage[s]]))  # noqa: E731
     return {"worlds": 3 * n, "wall_s": wall, "detect_s": {"aligned": detect(slice(0, n)), "jammed": detect(slice(n, 2 * n))},
+            "in_hole_at_check": {"aligned": int(in_hole[:n].sum()), "jammed": int(in_hole[n:2 * n].sum()), "of": n},
             "insertions": hresults.summary(ok[2 * n:], names[2 * n:])}
 
 
+def entered_during_check(tcp_pos, top, stage) -> np.ndarray:
+    """``(B,)`` the oracle's label of each world's alignment-check stream: whether the peg tip's
+    median depth below its hole's top during the check is at least the chamfer's (it is in the
+    entrance, aligned), from ``tcp_pos (B, T, 3)``, ``top (B, 3)`` and ``stage (B, T)``. An aimed-off
+    run whose exploration found the hole is aligned, not jammed."""
+    from cmpjax.sim.tasks import peg_hole
+    depth = top[:, None, 2] - tcp_pos[..., 2]
+    det = stage == pol.Stage.DETECT
+    return np.array([bool(d.any()) and float(np.median(x[d])) >= peg_hole.CHAMFER for x, d in zip(depth, det)])
+
+
 def stage_classifier(ctx: Context) -> dict:
-    """Grid search (Sec. 4): train on the first half of the aligned streams, score on the rest."""
+    """Grid search (Sec. 4): train on the first half of the aligned streams, score on the rest
+    and on the jammed ones; a stream's label is where the peg was during the check
+    (:func:`entered_during_check`), not where its run was aimed."""
     c = ctx.cfg.classifier
     d = load_npz(ctx.path("assist.npz"))
     streams = learning.detect_streams(d["wrench"], d["stage"], int(pol.Stage.DETECT))
-    kind = d["kind"]
-    aligned = [s for s, k in zip(streams, kind) if k == "aligned"]
-    jammed = [s for s, k in zip(streams, kind) if k == "jammed"]
+    check = d["kind"] != "insertion"          # the runs whose whole alignment check was recorded
+    aligned = [s for s, c, h in zip(streams, check, d["in_hole"]) if c and h]
+    jammed = [s for s, c, h in zip(streams, check, d["in_hole"]) if c and not h]
     half = max(1, len(aligned) // 2)
     best, rows = learning.grid_search(aligned[:half], aligned[half:], jammed, windows=c.windows, overlaps=c.overlaps,
                                       pools=c.pools, rho_lb=c.rho_lb, rho_ub=c.rho_ub, median_width=c.median_width,
@@ -285,7 +307,7 @@ def stage_uncertainty(ctx: Context) -> dict:
     d = load_npz(ctx.path("assist.npz"))
     ins = d["kind"] == "insertion"
     z = d["z"]
-    jam = (d["kind"] == "jammed")[:, None] & np.isin(d["stage"], [pol.Stage.EXPLORE, pol.Stage.DETECT])
+    jam = ((d["kind"] != "insertion") & ~d["in_hole"])[:, None] & np.isin(d["stage"], [pol.Stage.EXPLORE, pol.Stage.DETECT])
     part, V = cfg.train_part, cfg.gmm.validation_worlds
     task = get_task(part)
     phys = task.sample_physics(ctx.key_for("gmm_validation"), V, cfg.eval.condition)

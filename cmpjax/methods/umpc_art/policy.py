@@ -8,7 +8,7 @@ alignment, the policy retrieves: RETREAT (back off along ``-n_d``) and redoes st
 
 Per control tick, :func:`step` takes the (median-filtered) DDVFA label and the measured EE pose
 and returns the stage references for the AMPC: the pose reference, the stage wrench
-``lambda_stage`` (wDMP wrench, or the exploration/alignment force with its lever-arm torque)
+``lambda_stage`` (wDMP wrench, or the exploration/alignment force at the TCP)
 and the assembly axis. It is ``lax.scan``-able and vmappable over worlds.
 
 Reconstructions (Algorithm 2 gives no numbers; all configurable): a stage wDMP ends when its
@@ -18,7 +18,16 @@ ART learned only the aligned pattern; else that label); exploration and detectio
 ``explore_duration`` / ``detect_duration`` s; the retreat moves ``retreat_distance`` m along
 ``-n_d`` in ``retreat_duration`` s (linear in time). During EXPLORE/DETECT/RETREAT the pose
 reference is the pose held at the end of the alignment wDMP (offset by the retreat), and the
-stage wrench is the alignment wDMP's last wrench plus the jiggling force.
+stage wrench is the alignment wDMP's last wrench plus the jiggling force; during EXPLORE it also
+presses ``explore_press`` N along ``n_d`` (a reconstruction: an operator's alignment ends pressing
+the part onto the mating surface, a scripted one that enters the hole cleanly ends at 0 N, and a
+zero-mean jiggle alone does not search a surface it is not pushed onto).
+
+Every stage force acts at the TCP: the wrench is ``[F, 0]``. The paper's torque ``r_EE x F``
+(Sec. 3.2, with ``r_EE`` the EE position from forward kinematics) is the same force referred to
+the base origin, the reference point of a spatial (world-frame) Jacobian; our controllers map
+wrenches through the TCP Jacobian, where that torque would be a spurious moment of up to
+``|r_EE| |F|`` (about 3 Nm for the 6 N jiggle at 0.5 m).
 
 Baselines without an alignment check (``check_alignment=False``: CIC, MPC, MPVIC of uMPC-ART Sec. 4) go from
 EXPLORE to INSERT when ``explore_duration`` ends (0: straight from the alignment wDMP). With
@@ -79,6 +88,7 @@ class Params:
     max_retries: int = 1
     retreat_distance: float = 0.01
     retreat_duration: float = 1.0
+    explore_press: float = 0.0
     check_alignment: bool = True
     insert_offset: jnp.ndarray | None = None
 
@@ -105,7 +115,7 @@ class State:
 @struct.dataclass
 class Inputs:
     """One control tick's inputs: ``label`` int, the median-filtered DDVFA category (-1 = mismatch);
-    ``p_ee (3,)``, ``q_ee (4,)`` the measured EE pose (start of the insertion wDMP, lever arm)."""
+    ``p_ee (3,)``, ``q_ee (4,)`` the measured EE pose (where a retry's or the insertion's wDMP starts)."""
 
     label: jnp.ndarray
     p_ee: jnp.ndarray
@@ -204,11 +214,10 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
     # References of the current stage S (this tick).
     t_abs = state.t + dt
     n_d = params.n_d
-    r = p_ee
-    f_exp = exploration.exploration_force(params.explore, state.t_stage, params.p_goal, p_ee)
+    f_exp = exploration.exploration_force(params.explore, state.t_stage, params.p_goal, p_ee) + params.explore_press * n_d
     f_det = exploration.alignment_force(params.detect, state.t_stage, n_d)
     f = jnp.where(S == Stage.EXPLORE, 1.0, 0.0) * f_exp + jnp.where(S == Stage.DETECT, 1.0, 0.0) * f_det
-    w_jiggle = exploration.contact_wrench(r, f)
+    w_jiggle = exploration.contact_wrench(jnp.zeros_like(p_ee), f)     # a force at the TCP (module docstring)
     frac = jnp.clip(state.t_stage / params.retreat_duration, 0.0, 1.0)
     p_retreat = state.p_hold - params.retreat_distance * frac * n_d
     in_dmp = running
