@@ -12,8 +12,8 @@ from cmpjax.sim.tasks import TASKS, get_task
 # LEGO's diagonal condition was always a slow check (long insertions); it keeps its mark. Of the
 # three cylinder pegs (one scene class) the 12 mm one runs by default, in its nominal condition
 # (test_tasks_peg_hole.py runs the goal error's physics).
-_SLOW = {("lego", "diagonal"), ("peg_cyl12", "uncertain")} | {(f"peg_{p}", c) for p in ("cyl8", "cyl16")
-                                                              for c in ("nominal", "uncertain")}
+_SLOW = ({("lego", "diagonal"), ("peg_cyl12", "uncertain"), ("peg_cyl12", "far")}
+         | {(f"peg_{p}", c) for p in ("cyl8", "cyl16") for c in ("nominal", "uncertain", "far")})
 CASES = [pytest.param(t.name, c, marks=pytest.mark.slow if (t.name, c) in _SLOW else ()) for t in TASKS
          for c in t.conditions]
 

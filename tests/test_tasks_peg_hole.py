@@ -147,3 +147,19 @@ def test_mjx_matches_mujoco_on_the_chamfer():
     assert float(a.log.contact_force[0, -1, 0]) > 1.0                  # on the chamfer
     np.testing.assert_allclose(np.asarray(b.log.tcp_pos), np.asarray(a.log.tcp_pos), atol=1e-4)
     np.testing.assert_allclose(np.asarray(b.log.contact_force), np.asarray(a.log.contact_force), atol=1.0)
+
+
+def test_goal_errors_of_each_condition():
+    """The true hole lies within the jitter of the known goal (nominal), 1-3 mm from it (uncertain)
+    and 3-5 mm from it (far), in every direction; the start is within its offset of the known goal."""
+    task = ph.PegInHole("cyl8")
+    hole = task.model().body("hole").id
+    for cond, (lo, hi) in (("nominal", (0.0, task.hole_jitter * math.sqrt(2))), ("uncertain", task.goal_error),
+                           ("far", task.far_goal_error)):
+        phys = task.sample_physics(jax.random.PRNGKey(2), 24, cond)
+        err = np.asarray(phys.model["body_pos"])[:, hole, :2] - np.asarray(task.known_goal(phys))[:, :2]
+        dist = np.linalg.norm(err, axis=-1)
+        assert (dist >= lo - 1e-7).all() and (dist <= hi + 1e-7).all(), (cond, dist)
+        assert np.ptp(np.arctan2(err[:, 1], err[:, 0])) > math.pi
+    with pytest.raises(ValueError, match=r"one of \('nominal', 'uncertain', 'far'"):
+        task.sample_physics(jax.random.PRNGKey(0), 1, "farther")

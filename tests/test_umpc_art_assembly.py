@@ -153,20 +153,36 @@ def test_mpc_target_is_an_admittance_across_the_axis():
     np.testing.assert_allclose(stiff, p_ref, atol=1e-12)
 
 
+def test_cim_worlds_leave_the_assembly_axis_to_the_cim():
+    """Worlds that render a CIM drop the MPC's task weights along ``n_d`` (translation and the
+    rotation about it); the MPC baseline (``K = 0``) keeps all of them."""
+    from cmpjax.control import ampc
+    w = jnp.arange(1.0, 7.0)
+    skill = cl.Skill(policy=None, demo_goal=None, mpc=ampc.Params(model=None, dt=0.004, w_q=None, w_qd=None, w_u=None,
+                                                                  q_min=None, q_max=None, qd_max=None, tau_max=None,
+                                                                  w_task=w),
+                     compliance=None, classifier=None, uncertainty=None)
+    n = jnp.array([0.0, 0.0, -1.0])
+    knob = lambda k: cl.make_knobs(mpc=True, law=cl.LAW_UNCERTAINTY, k_lin=k, k_ang=(0.0, 0.0), retract=True,  # noqa: E731
+                                   explore_s=1.0, check_alignment=True, max_retries=1)
+    np.testing.assert_allclose(cl.mpc_params(skill, knob((100.0, 1500.0)), n).w_task, [1, 2, 0, 4, 5, 0])
+    np.testing.assert_allclose(cl.mpc_params(skill, knob((0.0, 0.0)), n).w_task, w)
+
+
 def test_check_streams_are_labelled_by_where_the_peg_was():
-    """A stream is aligned when the tip's median depth during the check reaches the chamfer's:
-    in the entrance (aligned), on the surface (jammed), never checked (not aligned)."""
-    from cmpjax.sim.tasks import peg_hole
-    top = np.array([[0.5, 0.0, 0.05]] * 3)
-    T = 10
+    """A stream is aligned when the peg's tip went below the chamfers (into the bore) in a tenth of
+    the check's ticks: pushed in and out of the bore (aligned), resting on the chamfer or the
+    surface (not), deep but never in the check (not)."""
+    from cmpjax.sim.tasks import peg_hole as ph
+    top = np.full(3, 0.05)
+    T, L = 40, ph.PEG_LEN - ph.PEG_ABOVE
     stage = np.full((3, T), pol.Stage.EXPLORE, np.int8)
-    stage[:2, 4:8] = pol.Stage.DETECT
-    z = np.full((3, T), 0.05)
-    z[0, 4:8] = 0.05 - 2 * peg_hole.CHAMFER
-    z[1, 4:8] = 0.05 - 0.2 * peg_hole.CHAMFER
-    z[2] = 0.0                                     # deep, but never in the check
-    pos = np.concatenate([np.full((3, T, 2), 0.5), z[..., None]], -1)
-    np.testing.assert_array_equal(pipeline.entered_during_check(pos, top, stage), [True, False, False])
+    stage[:2, 10:30] = pol.Stage.DETECT
+    tip = np.full((3, T), 0.05)
+    tip[0, 10:30] = 0.05 - np.where(np.arange(20) % 10 < 3, 0.004, 0.0008)   # in the bore 30% of the check
+    tip[1, 10:30] = 0.05 - 0.9 * (ph.CHAMFER + ph.PEG_CHAMFER)              # on the chamfer
+    tip[2] = 0.0                                                            # deep, never checked
+    np.testing.assert_array_equal(pipeline.entered_during_check(tip + L, top, stage), [True, False, False])
 
 
 def _robot_state(seed=0, n=7):

@@ -320,6 +320,20 @@ def mpc_target(skill: Skill, p_ref, n_d, force_stage, force_sensed, tcp_pos) -> 
     return tcp_pos + gap * jnp.minimum(1.0, skill.reach / jnp.maximum(jnp.linalg.norm(gap), 1e-12))
 
 
+def mpc_params(skill: Skill, k: Knobs, n_d) -> ampc.Params:
+    """The MPC of a world: where it renders a CIM (``k_lin_max > 0``), its task-space weights
+    are dropped along the assembly axis ``n_d`` (translation and rotation about it, componentwise
+    in world axes), so the adapted stiffness of eq. 23 and ``lambda_d`` set the axial motion and
+    force, which the MPC's prediction (eq. 17) contains, and the MPC does not hold the axis
+    against them (with them, 10 N along the axis moved the TCP by 1 mm at any ``K``). The postural
+    joint tracking stays. The MPC baseline (``K = 0``) keeps every weight."""
+    if skill.mpc.w_task is None:
+        return skill.mpc
+    ax = jnp.abs(n_d)
+    keep = jnp.where(k.k_lin_max > 0, 1.0 - jnp.concatenate([ax, ax]), 1.0)
+    return skill.mpc.replace(w_task=skill.mpc.w_task * keep)
+
+
 def executor_step(skill: Skill, ws: WorldState, plan, obs, wrench, t_plan, key):
     """One control tick of one world (module docstring); ``sim.rollout.ParamFn(executor_step, skill)``.
 
@@ -351,7 +365,7 @@ def executor_step(skill: Skill, ws: WorldState, plan, obs, wrench, t_plan, key):
                                   jnp.broadcast_to(R_ref, (H, 3, 3)), jnp.broadcast_to(lam, (H, 6)), S, out.n_d)
         ref = ref.replace(K=jnp.broadcast_to(K, (H, 6)), D=jnp.broadcast_to(D, (H, 6)),
                           lam_d=jnp.broadcast_to(lam, (H, 6)))
-        st, o = ampc.step(skill.mpc, ws.mpc, ampc.Inputs(r.q, r.qd, ref))
+        st, o = ampc.step(mpc_params(skill, k, out.n_d), ws.mpc, ampc.Inputs(r.q, r.qd, ref))
         return st, o.tau
 
     mpc_state, tau = jax.lax.cond(tick % skill.mpc_every == 0, solve, lambda _: (ws.mpc, ws.tau), None)

@@ -20,8 +20,11 @@
    vigilances on validation streams (aligned recognised, jammed rejected; Sec. 4, Fig. 5).
 4. **Uncertainty** (:func:`select_uncertainty`): GMM on the standardised ``z`` (K by BIC; its
    covariance floor chosen on closed-loop validation worlds and the jammed runs) and the
-   chi-square-shell calibration of eq. 22. The assistive runs use uMPC-ART's stiffness at ``S = 0``
-   (``K_max``), what it does when certain, so a nominal evaluation run sees the data it was fitted on.
+   chi-square-shell calibration of eq. 22. The assistive insertions use uMPC-ART's stiffness at
+   ``S = 0`` (``K_max``), what it does when certain, so a nominal evaluation run sees the data it
+   was fitted on; the alignment checks alternate ``K_max`` and ``K_min``, since an evaluation's
+   check runs at whichever ``S`` gives (a check at ``K_min`` pushes the peg deeper, and its
+   wrench spectrum differs).
 """
 from __future__ import annotations
 

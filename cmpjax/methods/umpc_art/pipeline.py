@@ -6,7 +6,7 @@
     assist          assistive reproductions (oracle goal): alignment checks on the true hole
                     (aligned streams), checks where a run aimed 2-3 mm off it lands, without
                     exploring (jammed streams; each stream labelled by where the peg really was),
-                    and insertions (the GMM's data), in one batch
+                    both at K_max and K_min in turn, and insertions (the GMM's data), in one batch
     classifier      the grid search of Sec. 4 (features and vigilances) on the assist streams:
                     DDVFA trained on half the aligned streams, scored on the other half and the jammed
     uncertainty     GMM (K by BIC) on the nominal reproductions' ``z = [e_x, edot_x, lambda_m]`` and
@@ -225,13 +225,15 @@ def stage_skill(ctx: Context) -> dict:
             "insert_offset_mm": (1e3 * np.asarray(off)).round(2).tolist()}
 
 
-def assist_knobs(cfg: UMPCARTConfig, label: int, explore: bool = True) -> cl.Knobs:
-    """An assistive run: uMPC-ART as it behaves when certain (``S = 0``: stiffness ``K_max``, no
-    retraction; the GMM does not exist yet), exploration (unless not ``explore``: the check then
-    runs where the alignment wDMP ended) and an alignment check fed the constant ``label`` (-1: the
-    whole check runs; 0: it confirms as soon as it can), no retrieval."""
+def assist_knobs(cfg: UMPCARTConfig, label: int, explore: bool = True, soft: bool = False) -> cl.Knobs:
+    """An assistive run: uMPC-ART as it behaves when certain (``S = 0``: stiffness ``K_max``; with
+    ``soft``, as when uncertain: ``K_min``), no retraction (the GMM does not exist yet),
+    exploration (unless not ``explore``: the check then runs where the alignment wDMP ended) and
+    an alignment check fed the constant ``label`` (-1: the whole check runs; 0: it confirms as
+    soon as it can), no retrieval."""
     c = cfg.compliance
-    return cl.make_knobs(mpc=True, law=cl.LAW_UNCERTAINTY, k_lin=(c.k_lin[1],) * 2, k_ang=(c.k_ang[1],) * 2,
+    i = 0 if soft else 1
+    return cl.make_knobs(mpc=True, law=cl.LAW_UNCERTAINTY, k_lin=(c.k_lin[i],) * 2, k_ang=(c.k_ang[i],) * 2,
                          retract=False, explore_s=cfg.policy.explore_s if explore else 0.0, check_alignment=True,
                          max_retries=0, label=label)
 
@@ -247,8 +249,9 @@ def stage_assist(ctx: Context) -> dict:
     ang = np.asarray(jax.random.uniform(k2, (n,), minval=-np.pi, maxval=np.pi))
     goal = top.copy()
     goal[n:2 * n, :2] += dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
-    knobs = stack_knobs([assist_knobs(cfg, -1)] * n + [assist_knobs(cfg, -1, explore=False)] * n
-                        + [assist_knobs(cfg, 0)] * n)
+    # the checks alternate K_max and K_min: the check runs at either, as S decides in evaluation
+    checks = [assist_knobs(cfg, -1, explore=e, soft=bool(i % 2)) for e in (True, False) for i in range(n)]
+    knobs = stack_knobs(checks + [assist_knobs(cfg, 0)] * n)
     res, wall = ctx.run("assist", part, "nominal", with_goal(phys, goal), knobs, ctx.skill(part, trained=False),
                         cfg.assist.duration_s, log_every=1)
     lg = res.log
@@ -256,7 +259,7 @@ def stage_assist(ctx: Context) -> dict:
                                            lg.wrench), np.float32)
     ok, names = task.trial_outcomes(res)
     stage = np.asarray(lg.aux["stage"], np.int8)
-    in_hole = entered_during_check(np.asarray(lg.tcp_pos), top, stage)
+    in_hole = entered_during_check(np.asarray(lg.body_pos)[:, :, 0, 2], top[:, 2], stage)
     atomic_savez(ctx.path("assist.npz"), wrench=np.asarray(lg.wrench, np.float32), stage=stage, z=z,
                  kind=np.repeat(ASSIST_KINDS, n), in_hole=in_hole, success=ok, outcome=np.array(names),
                  dt=task.control_dt)
@@ -266,15 +269,18 @@ def stage_assist(ctx: Context) -> dict:
             "insertions": hresults.summary(ok[2 * n:], names[2 * n:])}
 
 
-def entered_during_check(tcp_pos, top, stage) -> np.ndarray:
-    """``(B,)`` the oracle's label of each world's alignment-check stream: whether the peg tip's
-    median depth below its hole's top during the check is at least the chamfer's (it is in the
-    entrance, aligned), from ``tcp_pos (B, T, 3)``, ``top (B, 3)`` and ``stage (B, T)``. An aimed-off
-    run whose exploration found the hole is aligned, not jammed."""
-    from cmpjax.sim.tasks import peg_hole
-    depth = top[:, None, 2] - tcp_pos[..., 2]
+def entered_during_check(peg_z, top_z, stage) -> np.ndarray:
+    """``(B,)`` the oracle's label of each world's alignment-check stream: whether the peg's tip
+    went into the bore during the check, at least the hole's chamfer plus the peg's tip chamfer
+    below the hole's top (deeper than a peg resting on the surface or the chamfer can reach) in a
+    tenth of its ticks. ``peg_z (B, T)`` the peg body's height [m] (tracked; its tip is
+    ``PEG_LEN - PEG_ABOVE`` below it, the tilt's share negligible), ``top_z (B,)``, ``stage (B, T)``.
+    An aimed-off run that slid in is aligned, not jammed; a world that never checked is not."""
+    from cmpjax.sim.tasks import peg_hole as ph
+    depth = top_z[:, None] - (peg_z - (ph.PEG_LEN - ph.PEG_ABOVE))
     det = stage == pol.Stage.DETECT
-    return np.array([bool(d.any()) and float(np.median(x[d])) >= peg_hole.CHAMFER for x, d in zip(depth, det)])
+    return np.array([bool(d.any()) and float(np.percentile(x[d], 90)) >= ph.CHAMFER + ph.PEG_CHAMFER
+                     for x, d in zip(depth, det)])
 
 
 def stage_classifier(ctx: Context) -> dict:

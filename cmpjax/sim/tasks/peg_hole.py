@@ -20,7 +20,9 @@ wrench. The TCP (site ``tcp``) is the peg's tip where the grasp holds it at rest
 
 Conditions: ``"nominal"`` -- the hole lies at its known pose ``HOLE_XY`` (up to
 ``hole_jitter``); ``"uncertain"`` (alias ``"challenging"``) -- the hole lies ``goal_error`` m
-(uniform range, random direction) from where the method is told it is. Either way a world starts
+(uniform range, random direction) from where the method is told it is; ``"far"`` -- the same
+with ``far_goal_error``, beyond what the chamfer and the compliant grasp absorb in a direct
+descent of the 16 mm peg (``docs/results/umpc_art_assembly.md``). Either way a world starts
 with the peg tip ``START_HEIGHT`` above the hole top, offset laterally by up to ``start_offset``
 from the known hole centre. ``known_goal(physics)`` is what a method is told; the true hole pose is
 tracked (``SimObs.body_pos[1]``) for the expert and the success test only.
@@ -69,7 +71,7 @@ SOLREF, SOLIMP = (0.002, 1.0), (0.95, 0.99, 0.0005, 0.5, 2.0)
 INSERT_DEPTH, FORCE_LIMIT, JAM_FORCE = 0.02, 60.0, 3.0
 FORCE_TAU = 0.01                               # s, the force limit's low-pass (a 100 Hz F/T sensor's view)
 
-CONDITIONS = ("nominal", "uncertain")
+CONDITIONS = ("nominal", "uncertain", "far")
 ALIASES = {"challenging": "uncertain"}
 GRASP_AXES = ("x", "y", "rx", "ry")
 
@@ -129,6 +131,7 @@ class PegInHole(Task):
     start_offset = 0.005            # peg tip start, uniform +- in x and y around the known goal [m]
     hole_jitter = 0.0002            # nominal: hole placement jitter, uniform +- [m]
     goal_error = (0.001, 0.003)     # uncertain: distance of the true hole from the known goal [m]
+    far_goal_error = (0.003, 0.005)  # far: the same, farther
 
     def __init__(self, peg: str = "cyl12", clearance: float = CLEARANCE):
         if peg not in DIAMETERS:
@@ -218,7 +221,8 @@ class PegInHole(Task):
         if c == "nominal":
             err = np.asarray(jax.random.uniform(k2, (n_worlds, 2), minval=-self.hole_jitter, maxval=self.hole_jitter))
         else:
-            dist = np.asarray(jax.random.uniform(k2, (n_worlds,), minval=self.goal_error[0], maxval=self.goal_error[1]))
+            lo, hi = self.goal_error if c == "uncertain" else self.far_goal_error
+            dist = np.asarray(jax.random.uniform(k2, (n_worlds,), minval=lo, maxval=hi))
             ang = np.asarray(jax.random.uniform(k3, (n_worlds,), minval=-math.pi, maxval=math.pi))
             err = dist[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
         info = robots.fr3_info(tool="none")
