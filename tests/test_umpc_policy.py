@@ -139,3 +139,30 @@ def test_without_alignment_check_and_with_relative_insertion_goal(params):
     np.testing.assert_allclose(np.asarray(st.insert_goal), np.asarray(start) + np.asarray(off), atol=2e-3)
     np.testing.assert_allclose(np.asarray(outs[-1].p_ref), np.asarray(st.insert_goal), atol=2e-3)
     assert abs(float(st.insert_goal[2]) - float(params.insert.pose.position.goal[2])) > 0.01
+
+
+def test_the_check_starts_where_the_exploration_left_the_ee(params):
+    """Entering DETECT, the held pose moves across ``n_d`` to the measured EE (the misalignment the
+    exploration resolved) and keeps its depth along ``n_d``; the insertion then starts there."""
+    step = jax.jit(lambda st, lab, p, q: pol.step(params, st, pol.Inputs(lab, p, q)))
+    st = pol.init(params, jnp.array([0.4, 0.0, 0.2]), jnp.array([1.0, 0, 0, 0]))
+    p, q = st.p_hold, st.q_hold
+    shift = jnp.array([0.002, -0.001, -0.003])      # where the exploration left the EE, off the reference
+    held, det_refs = None, []
+    for _ in range(300):
+        prev = int(st.stage)
+        st, out = step(st, jnp.asarray(0 if prev == S.DETECT else -1), p, q)
+        if int(out.stage) == S.EXPLORE:
+            held = np.asarray(out.p_ref)
+            p = out.p_ref + shift
+        else:
+            p = out.p_ref
+        q = out.q_ref
+        if int(out.stage) == S.DETECT:
+            det_refs.append(np.asarray(out.p_ref))
+        if int(st.stage) == S.INSERT:
+            break
+    assert det_refs, "never reached DETECT"
+    want = held + np.array([0.002, -0.001, 0.0])    # across n_d = -z only
+    np.testing.assert_allclose(det_refs[0], want, atol=1e-6)
+    np.testing.assert_allclose(det_refs[-1], want, atol=1e-6)

@@ -17,7 +17,9 @@ with an "aligned" label (any label >= 0 when ``aligned_label < 0``, i.e. the pap
 ART learned only the aligned pattern; else that label); exploration and detection last
 ``explore_duration`` / ``detect_duration`` s; the retreat moves ``retreat_distance`` m along
 ``-n_d`` in ``retreat_duration`` s (linear in time). During EXPLORE/DETECT/RETREAT the pose
-reference is the pose held at the end of the alignment wDMP (offset by the retreat), and the
+reference is the pose held at the end of the alignment wDMP (offset by the retreat; from DETECT
+on, moved across ``n_d`` to where the exploration left the EE, so a peg that found the hole is
+checked, and inserted, where it is, not pressed against the wall toward the estimated goal), and the
 stage wrench is the alignment wDMP's last wrench plus the jiggling force; during EXPLORE it also
 presses ``explore_press`` N along ``n_d`` (a reconstruction: an operator's alignment ends pressing
 the part onto the mating surface, a scripted one that enters the hole cleanly ends at 0 N, and a
@@ -224,8 +226,11 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
     p_ref = jnp.where(in_dmp, p_dmp, jnp.where(S == Stage.RETREAT, p_retreat, state.p_hold))
     q_ref = jnp.where(in_dmp, q_dmp, state.q_hold)
     w_ref = jnp.where(in_dmp, w_dmp, state.w_hold + w_jiggle)
-    # After a retreat the hold pose is the retreated pose.
+    # After a retreat the hold pose is the retreated pose; the check starts where the exploration
+    # left the EE across the axis (the misalignment it resolved), at the held depth along it.
     p_hold = jnp.where(retreat_done, p_retreat, p_hold)
+    across = jnp.eye(3) - jnp.outer(n_d, n_d)
+    p_hold = jnp.where(changed & (nxt == Stage.DETECT), p_hold + across @ (p_ee - p_hold), p_hold)
 
     new = State(stage=nxt, t_stage=jnp.where(changed, 0.0, t_st).astype(state.t_stage.dtype), t=t_abs,
                       attempt=state.attempt + retry.astype(jnp.int32), n_aligned=jnp.where(changed, 0, n_al),
