@@ -249,6 +249,8 @@ def test_bad_input_is_refused():
         hconfig.parse(UMPCARTConfig, None, ["compliance.k_lin=[500,100]"])
     with pytest.raises(ConfigError, match="'mpc.lateral_compliance' must be >= 0"):
         hconfig.parse(UMPCARTConfig, None, ["mpc.lateral_compliance=-1e-4"])
+    with pytest.raises(ConfigError, match="eval.condition must be one of nominal, uncertain, far"):
+        hconfig.parse(UMPCARTConfig, None, ["eval.condition=hard"])
     with pytest.raises(ConfigError, match="not a uMPC-ART"):
         hconfig.parse(UMPCARTConfig, None, ["eval.methods=[dq_cmp]"])
     with pytest.raises(ValueError, match="never reaches"):

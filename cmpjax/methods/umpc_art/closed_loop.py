@@ -14,7 +14,7 @@ Every control tick, per world (``executor_step``):
    over the horizon (displaced across ``n_d`` by the admittance ``Skill.lateral_compliance``);
    its first torque is held until the next solve.
 
-The contact model in free space (our decision, tested in ``tests/test_umpc_closed_loop.py``): the
+The contact model in free space (our decision, tested in ``tests/test_umpc_art_assembly.py``): the
 CIM wrench is *rendered by the controller*, ``tau = u_MPC + J^T (K e_x - D J qd + lambda_d)`` at
 the measured state, and it is the same term the MPC's prediction (eq. 17) contains. The
 prediction is then exact in free space (the arm model is our own rigid-chain FR3 model, as a
@@ -325,7 +325,8 @@ def mpc_params(skill: Skill, k: Knobs, n_d) -> ampc.Params:
     are dropped along the assembly axis ``n_d`` (translation and rotation about it, componentwise
     in world axes), so the adapted stiffness of eq. 23 and ``lambda_d`` set the axial motion and
     force, which the MPC's prediction (eq. 17) contains, and the MPC does not hold the axis
-    against them (with them, 10 N along the axis moved the TCP by 1 mm at any ``K``). The postural
+    against them (with them, the assistive checks' 10 N push at ``K_max`` moved the TCP about 1 mm
+    into a hole it was aligned with, where the CIM alone would give 7 mm). The postural
     joint tracking stays. The MPC baseline (``K = 0``) keeps every weight."""
     if skill.mpc.w_task is None:
         return skill.mpc

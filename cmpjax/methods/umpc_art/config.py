@@ -130,8 +130,12 @@ class UMPCARTConfig:
                                   f"known: {', '.join(METHODS.names(paper='umpc_art'))}")
         if not self.eval.methods or not self.eval.parts:
             raise ConfigError("eval.methods and eval.parts must each name at least one entry")
-        if self.eval.condition not in ("nominal", "uncertain", "challenging", "far"):
-            raise ConfigError(f"eval.condition must be nominal, uncertain or far, got {self.eval.condition!r}")
+        from cmpjax.sim.tasks import get_task
+        for name in self.eval.parts:
+            known = get_task(name).conditions
+            if self.eval.condition not in known:
+                raise ConfigError(f"eval.condition must be one of {', '.join(known)} (the conditions of {name}), "
+                                  f"got {self.eval.condition!r}")
         for name, v, lo in (("eval.trials", self.eval.trials, 1), ("assist.worlds", self.assist.worlds, 2),
                             ("demo.n_basis", self.demo.n_basis, 2), ("mpc.horizon", self.mpc.horizon, 1),
                             ("mpc.every", self.mpc.every, 1), ("mpc.iterations", self.mpc.iterations, 1),

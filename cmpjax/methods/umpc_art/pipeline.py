@@ -291,8 +291,8 @@ def stage_classifier(ctx: Context) -> dict:
     d = load_npz(ctx.path("assist.npz"))
     streams = learning.detect_streams(d["wrench"], d["stage"], int(pol.Stage.DETECT))
     check = d["kind"] != "insertion"          # the runs whose whole alignment check was recorded
-    aligned = [s for s, c, h in zip(streams, check, d["in_hole"]) if c and h]
-    jammed = [s for s, c, h in zip(streams, check, d["in_hole"]) if c and not h]
+    aligned = [s for s, chk, h in zip(streams, check, d["in_hole"]) if chk and h]
+    jammed = [s for s, chk, h in zip(streams, check, d["in_hole"]) if chk and not h]
     half = max(1, len(aligned) // 2)
     best, rows = learning.grid_search(aligned[:half], aligned[half:], jammed, windows=c.windows, overlaps=c.overlaps,
                                       pools=c.pools, rho_lb=c.rho_lb, rho_ub=c.rho_ub, median_width=c.median_width,
