@@ -47,7 +47,7 @@ def main(argv=None) -> None:
     cfg = hconfig.parse(UMPCARTConfig, None, [f"backend={a.backend}", f"n_threads={a.threads}"])
     ctx = pipeline.Context(cfg, tempfile.mkdtemp(prefix="bench-umpc-"), log=lambda s: None)
     pipeline.stage_demo(ctx)
-    part, cond = cfg.train_part, cfg.eval.condition
+    part, cond = ctx.train_part, cfg.eval.condition
     task = get_task(part)
     skill = ctx.skill(part, trained=False)
     be = ctx.backend(part, cond)

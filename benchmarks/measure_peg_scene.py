@@ -1,4 +1,4 @@
-"""Does the peg-in-hole scene discriminate? (uMPC-ART Table 1 scene, ``sim/tasks/peg_hole.py``.)
+"""Does the peg-in-hole scene discriminate? (uMPC-ART Table 1 scene, ``sim/tasks/assembly.py``.)
 
 For each peg and condition, N worlds as one batch per controller (C engine):
 

@@ -100,8 +100,9 @@ def test_every_preset_loads_from_any_working_directory_and_every_value_takes_eff
         import json, yaml
         from cmpjax.harness import config, presets
         from cmpjax.methods.gipd.config import GIPDConfig, SweepConfig
+        from cmpjax.methods.umpc_art.config import UMPCARTConfig
         out = {}
-        for exp, schema in (("gipd", GIPDConfig), ("sweep", SweepConfig)):
+        for exp, schema in (("gipd", GIPDConfig), ("sweep", SweepConfig), ("umpc_art", UMPCARTConfig)):
             for name in presets.names(exp):
                 path = presets.path(exp, name)
                 flat = {}
@@ -119,7 +120,8 @@ def test_every_preset_loads_from_any_working_directory_and_every_value_takes_eff
     """)
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert {"gipd/default", "gipd/medium", "gipd/full", "sweep/default", "sweep/full"} <= set(out)
+    assert {"gipd/default", "gipd/medium", "gipd/full", "sweep/default", "sweep/full", "umpc_art/default",
+            "umpc_art/families", "umpc_art/full"} <= set(out)
     for name, r in out.items():
         assert r["ok"], name
     with pytest.raises(ConfigError, match="no preset 'doesnotexist' for gipd; presets: default, full, medium"):

@@ -9,11 +9,13 @@ import pytest
 from cmpjax.sim import experts
 from cmpjax.sim.tasks import TASKS, get_task
 
-# LEGO's diagonal condition was always a slow check (long insertions); it keeps its mark. Of the
-# three cylinder pegs (one scene class) the 12 mm one runs by default, in its nominal condition
-# (test_tasks_peg_hole.py runs the goal error's physics).
-_SLOW = ({("lego", "diagonal"), ("peg_cyl12", "uncertain"), ("peg_cyl12", "far")}
-         | {(f"peg_{p}", c) for p in ("cyl8", "cyl16") for c in ("nominal", "uncertain", "far")})
+# LEGO's diagonal condition was always a slow check (long insertions); it keeps its mark. Of
+# uMPC-ART's 13 parts (one scene class) the 12 mm cylinder peg, the 3-prong plug and the wheel
+# bearing run by default, in their nominal condition (test_tasks_assembly.py runs the goal error's
+# physics on every kind of fixture).
+_FAST_ASSEMBLY = {("peg_cyl12", "nominal"), ("plug_3prong", "nominal"), ("brake_bearing", "nominal")}
+_SLOW = {("lego", "diagonal")} | {(t.name, c) for t in TASKS if t.paper == "umpc_art" for c in t.conditions
+                                  if (t.name, c) not in _FAST_ASSEMBLY}
 CASES = [pytest.param(t.name, c, marks=pytest.mark.slow if (t.name, c) in _SLOW else ()) for t in TASKS
          for c in t.conditions]
 

@@ -41,14 +41,16 @@ def run_dir(tmp_path_factory):
 
 def test_learning_protocol_and_outputs(run_dir):
     for name in ("config.yaml", "stages.json", "metrics.json", "tables.md", "outcomes.png", "fig7.png",
-                 "fig8_peg_cyl16.png", "data/demo.npz", "data/assist.npz", "data/classifier.npz", "data/uncertainty.npz"):
+                 "fig8_peg_cyl16.png", *(f"data/peg_cyl16/{f}.npz" for f in ("demo", "assist", "classifier", "uncertainty"))):
         assert (run_dir / name).is_file(), name
     m = json.loads((run_dir / "metrics.json").read_text())
+    assert list(m["training"]) == ["peg_cyl16"]          # only the families of eval.parts are trained
+    m = {**m, **m["training"]["peg_cyl16"]}
     assert m["demo"]["success"]
     assert m["skill"]["reproduction_rmse_mm"] < 1.0
     assert abs(m["skill"]["insert_offset_mm"][2] + 30.0) < 2.0          # the insertion goes 30 mm down
     assert m["assist"]["insertions"]["success"] == 2                     # the operator-aligned insertions work
-    a = load_npz(run_dir / "data" / "assist.npz")
+    a = load_npz(run_dir / "data" / "peg_cyl16" / "assist.npz")
     detect = (a["stage"] == pol.Stage.DETECT).sum(1) * float(a["dt"])
     np.testing.assert_allclose(detect[a["kind"] != "insertion"], 1.0, atol=0.01)   # the whole check is recorded
     u = m["uncertainty"]
@@ -173,14 +175,15 @@ def test_check_streams_are_labelled_by_where_the_peg_was():
     """A stream is aligned when the peg's tip went below the chamfers (into the bore) in a tenth of
     the check's ticks: pushed in and out of the bore (aligned), resting on the chamfer or the
     surface (not), deep but never in the check (not)."""
-    from cmpjax.sim.tasks import peg_hole as ph
+    from cmpjax.sim.tasks import assembly_parts as ap
+    from cmpjax.sim.tasks.assembly import TIP_Z as L
     top = np.full(3, 0.05)
-    T, L = 40, ph.PEG_LEN - ph.PEG_ABOVE
+    T = 40
     stage = np.full((3, T), pol.Stage.EXPLORE, np.int8)
     stage[:2, 10:30] = pol.Stage.DETECT
     tip = np.full((3, T), 0.05)
     tip[0, 10:30] = 0.05 - np.where(np.arange(20) % 10 < 3, 0.004, 0.0008)   # in the bore 30% of the check
-    tip[1, 10:30] = 0.05 - 0.9 * (ph.CHAMFER + ph.PEG_CHAMFER)              # on the chamfer
+    tip[1, 10:30] = 0.05 - 0.9 * (ap.CHAMFER + ap.PEG_CHAMFER)              # on the chamfer
     tip[2] = 0.0                                                            # deep, never checked
     np.testing.assert_array_equal(pipeline.entered_during_check(tip + L, top, stage), [True, False, False])
 
@@ -253,6 +256,10 @@ def test_bad_input_is_refused():
         hconfig.parse(UMPCARTConfig, None, ["eval.condition=hard"])
     with pytest.raises(ConfigError, match="not a uMPC-ART"):
         hconfig.parse(UMPCARTConfig, None, ["eval.methods=[dq_cmp]"])
+    with pytest.raises(ConfigError, match="one part per task family"):
+        hconfig.parse(UMPCARTConfig, None, ["train_parts=[peg_cyl16,gear_40]"])
+    with pytest.raises(ConfigError, match="eval part 'plug_2prong' is of the 'plug' family, which no entry"):
+        hconfig.parse(UMPCARTConfig, None, ["train_parts=[peg_cyl16]", "eval.parts=[peg_cyl8,plug_2prong]"])
     with pytest.raises(ValueError, match="never reaches"):
         learning.segment_demo(np.tile([0.5, 0.0, 0.08], (50, 1)), hole_top=0.05)
 

@@ -41,7 +41,7 @@ from cmpjax.sim.tasks import boxflip as _bf
 from cmpjax.sim.tasks import foam as _foam
 from cmpjax.sim.tasks import lego as _lego
 from cmpjax.sim.tasks import mcb as _mcb
-from cmpjax.sim.tasks import peg_hole as _peg
+from cmpjax.sim.tasks import assembly as _peg
 from cmpjax.sim.tasks import shoe as _shoe
 from cmpjax.sim.types import SimObs
 

@@ -103,7 +103,9 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class UMPCARTConfig:
-    train_part: str = "peg_cyl16"   # the paper trains on the large cylinder peg
+    # One training part per task family (the paper: the large cylinder peg, the 3-prong plug, the
+    # wheel bearing); only the families of eval.parts are trained.
+    train_parts: tuple[str, ...] = ("peg_cyl16", "plug_3prong", "brake_bearing")
     seed: int = 0
     backend: Literal["auto", "mujoco", "mjx"] = "auto"
     n_threads: int = 2
@@ -117,20 +119,40 @@ class UMPCARTConfig:
     gmm: GMMConfig = field(default_factory=GMMConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
+    def trainer_of(self, part: str) -> str:
+        """The training part whose skill ``part`` is evaluated with: the one of its task family."""
+        from cmpjax.sim.tasks import get_task
+        family = get_task(part).family
+        return next(t for t in self.train_parts if get_task(t).family == family)
+
+    @property
+    def trainers(self) -> tuple[str, ...]:
+        """The training parts that ``eval.parts`` needs, in the order of ``train_parts``."""
+        used = {self.trainer_of(p) for p in self.eval.parts}
+        return tuple(t for t in self.train_parts if t in used)
+
     def check(self) -> None:
         """Rules across fields and against the registries (called by ``harness.config.parse``)."""
         from cmpjax.methods import METHODS
         from cmpjax.sim.tasks import TASKS
-        for name in (self.train_part, *self.eval.parts):
+        for name in (*self.train_parts, *self.eval.parts):
             if TASKS.get(name, what="part").paper != "umpc_art":
                 raise ConfigError(f"part {name!r} is not a uMPC-ART scene; known: {', '.join(TASKS.names(paper='umpc_art'))}")
+        from cmpjax.sim.tasks import get_task
+        families = [get_task(t).family for t in self.train_parts]
+        if len(set(families)) != len(families):
+            raise ConfigError(f"train_parts must name one part per task family, got {list(self.train_parts)} "
+                              f"(families {families})")
+        for name in self.eval.parts:
+            if get_task(name).family not in families:
+                raise ConfigError(f"eval part {name!r} is of the {get_task(name).family!r} family, which no entry of "
+                                  f"train_parts ({', '.join(self.train_parts)}) trains")
         for m in self.eval.methods:
             if METHODS.get(m, what="eval.methods entry").paper != "umpc_art":
                 raise ConfigError(f"eval.methods entry {m!r} is not a uMPC-ART method; "
                                   f"known: {', '.join(METHODS.names(paper='umpc_art'))}")
         if not self.eval.methods or not self.eval.parts:
             raise ConfigError("eval.methods and eval.parts must each name at least one entry")
-        from cmpjax.sim.tasks import get_task
         for name in self.eval.parts:
             known = get_task(name).conditions
             if self.eval.condition not in known:

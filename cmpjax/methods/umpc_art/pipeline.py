@@ -1,15 +1,20 @@
 """The uMPC-ART assembly experiment (uMPC-ART Algorithm 1 and Sec. 4), as resumable stages.
 
-    demo            the scripted expert on the training part (``train_part``), nominal, aimed at
-                    the true hole: the kinesthetic stand-in, logged at the control rate
-    skill           alignment and insertion wDMPs fitted to the segmented demonstration (eqs. 1-9)
-    assist          assistive reproductions (oracle goal): alignment checks on the true hole
+Algorithm 1 runs once per task family that ``eval.parts`` needs, on that family's training part T
+(``train_parts``: the large cylinder peg, the 3-prong plug, the wheel bearing), its outputs under
+``data/<T>/``; every part is then evaluated with its family's skill (Sec. 4: "the operator selects
+the task class in advance").
+
+    demo_<T>        the scripted expert on T, nominal, aimed at the true fixture: the kinesthetic
+                    stand-in, logged at the control rate
+    skill_<T>       alignment and insertion wDMPs fitted to the segmented demonstration (eqs. 1-9)
+    assist_<T>      assistive reproductions (oracle goal): alignment checks on the true hole
                     (aligned streams), checks where a run aimed 2-3 mm off it lands, without
                     exploring (jammed streams; each stream labelled by where the peg really was),
                     both at K_max and K_min in turn, and insertions (the GMM's data), in one batch
-    classifier      the grid search of Sec. 4 (features and vigilances) on the assist streams:
+    classifier_<T>  the grid search of Sec. 4 (features and vigilances) on the assist streams:
                     DDVFA trained on half the aligned streams, scored on the other half and the jammed
-    uncertainty     GMM (K by BIC) on the nominal reproductions' ``z = [e_x, edot_x, lambda_m]`` and
+    uncertainty_<T> GMM (K by BIC) on the nominal reproductions' ``z = [e_x, edot_x, lambda_m]`` and
                     its chi-square-shell calibration (eqs. 19-22); the covariance floor chosen on
                     closed-loop validation worlds
     eval_<part>     every method x ``eval.trials`` worlds of ``eval.condition`` on one part, ONE batch,
@@ -17,10 +22,12 @@
                     time, retrievals, contact forces (Tables 1-3, Figs. 7-8)
 
 Seeds: the demonstration, the assist worlds and each part's evaluation worlds are disjoint draws
-(named keys of ``seed``); nothing is chosen on the evaluation worlds.
+(named keys of ``seed``; each family's training draws the same keys, on its own scene); nothing is
+chosen on the evaluation worlds.
 """
 from __future__ import annotations
 
+import copy
 import os
 import time
 import zlib
@@ -43,29 +50,43 @@ from cmpjax.methods.umpc_art.config import UMPCARTConfig
 from cmpjax.primitives import cartesian_dmp as cdmp
 from cmpjax.primitives import dmp
 from cmpjax.sim import backends, experts, robots, rollout
-from cmpjax.sim.tasks import get_task
+from cmpjax.sim.tasks import assembly, assembly_parts, get_task
 
 N_D = (0.0, 0.0, -1.0)        # the assembly axis: into the hole (world -z)
 ASSIST_KINDS = ("aligned", "jammed", "insertion")
 
 
 class Context:
-    """Static objects of one run: config, backends per part, the learned skill."""
+    """Static objects of one run: config, backends per part, the learned skills. ``path`` names the
+    training artefacts of ``train_part`` (``data/<train_part>/``; :meth:`trained_on` gives the
+    view of another training part, sharing the backends)."""
 
     def __init__(self, cfg: UMPCARTConfig, run_dir: str, log: Callable[[str], None] = print):
         if not isinstance(cfg, UMPCARTConfig):
             raise TypeError(f"Context needs a UMPCARTConfig (cmpjax.harness.config.parse), got {type(cfg).__name__}")
         self.cfg, self.run_dir, self.log = cfg, run_dir, log
         self.data_dir = os.path.join(run_dir, "data")
-        os.makedirs(self.data_dir, exist_ok=True)
+        self.train_part = cfg.trainers[0]
+        os.makedirs(os.path.join(self.data_dir, self.train_part), exist_ok=True)
         self.key = jax.random.PRNGKey(cfg.seed)
         self.backend_kind = backends.resolve_kind(cfg.backend)
         self.device = jax.devices()[0].device_kind
         self.dmp_config = cdmp.CartesianDMPConfig(dmp.DMPConfig(n_basis=cfg.demo.n_basis))
         self._backends: dict = {}
 
+    def trained_on(self, train_part: str) -> "Context":
+        """This context for the training part ``train_part`` (its artefacts under ``data/<train_part>/``)."""
+        view = copy.copy(self)
+        view.train_part = train_part
+        os.makedirs(os.path.join(self.data_dir, train_part), exist_ok=True)
+        return view
+
     def path(self, name: str) -> str:
-        return os.path.join(self.data_dir, name)
+        """A training artefact of ``train_part``."""
+        return os.path.join(self.data_dir, self.train_part, name)
+
+    def eval_path(self, part: str) -> str:
+        return os.path.join(self.data_dir, f"eval_{part}.npz")
 
     def key_for(self, name: str) -> jax.Array:
         return jax.random.fold_in(self.key, zlib.crc32(name.encode()) % (2 ** 31))
@@ -85,8 +106,11 @@ class Context:
         return align, insert, off, jnp.asarray(d["goal"], jnp.float32)
 
     def skill(self, part: str, trained: bool = True) -> cl.Skill:
-        """The closed loop's shared parameters on ``part``: the training part's wDMPs, the MPC on the
-        part's own arm model, and the trained classifier and GMM (placeholders if not ``trained``)."""
+        """The closed loop's shared parameters on ``part``: the wDMPs of its family's training part,
+        the MPC on the part's own arm model, and that training's classifier and GMM (placeholders if
+        not ``trained``)."""
+        if self.cfg.trainer_of(part) != self.train_part:
+            return self.trained_on(self.cfg.trainer_of(part)).skill(part, trained)
         cfg, task = self.cfg, get_task(part)
         align, insert, off, goal = self.stages()
         p = cfg.policy
@@ -144,7 +168,7 @@ def tile_physics(physics, reps: int):
 
 def hole_top(task, physics) -> np.ndarray:
     """``(B, 3)`` each world's true hole top centre (the ``hole`` body's position)."""
-    return np.asarray(physics.model["body_pos"])[:, task.model("nominal").body("hole").id, :]
+    return np.asarray(physics.model["body_pos"])[:, task.model("nominal").body("fixture").id, :]
 
 
 def with_goal(physics, goal):
@@ -192,8 +216,8 @@ def load_uncertainty(path: str) -> cl.Uncertainty:
 # Stages
 # ------------------------------------------------------------------------------------------------
 def stage_demo(ctx: Context) -> dict:
-    """The scripted expert on the training part (nominal, aimed at the true hole), segmented."""
-    task = get_task(ctx.cfg.train_part)
+    """The scripted expert on the training part (nominal, aimed at the true fixture), segmented."""
+    task = get_task(ctx.train_part)
     phys = task.sample_physics(ctx.key_for("demo"), 1, "nominal")
     res = experts.run(task, "nominal", phys, experts.get_expert(task), backend=ctx.backend(task.name, "nominal"),
                       duration_s=ctx.cfg.demo.duration_s)
@@ -240,7 +264,7 @@ def assist_knobs(cfg: UMPCARTConfig, label: int, explore: bool = True, soft: boo
 
 def stage_assist(ctx: Context) -> dict:
     """Aligned, jammed and insertion runs on the training part in one batch (module docstring)."""
-    cfg, part = ctx.cfg, ctx.cfg.train_part
+    cfg, part = ctx.cfg, ctx.train_part
     task, n = get_task(part), cfg.assist.worlds
     phys = task.sample_physics(ctx.key_for("assist"), 3 * n, "nominal")
     top = hole_top(task, phys)
@@ -269,17 +293,16 @@ def stage_assist(ctx: Context) -> dict:
             "insertions": hresults.summary(ok[2 * n:], names[2 * n:])}
 
 
-def entered_during_check(peg_z, top_z, stage) -> np.ndarray:
-    """``(B,)`` the oracle's label of each world's alignment-check stream: whether the peg's tip
-    went into the bore during the check, at least the hole's chamfer plus the peg's tip chamfer
-    below the hole's top (deeper than a peg resting on the surface or the chamfer can reach) in a
-    tenth of its ticks. ``peg_z (B, T)`` the peg body's height [m] (tracked; its tip is
-    ``PEG_LEN - PEG_ABOVE`` below it, the tilt's share negligible), ``top_z (B,)``, ``stage (B, T)``.
+def entered_during_check(part_z, top_z, stage) -> np.ndarray:
+    """``(B,)`` the oracle's label of each world's alignment-check stream: whether the part's tip
+    went into its mate during the check, at least the fixture's chamfer plus the part's tip chamfer
+    below the mating face (deeper than a part resting on the surface or the chamfer can reach) in a
+    tenth of its ticks. ``part_z (B, T)`` the part body's height [m] (tracked; its tip is
+    ``assembly.TIP_Z`` below it, the tilt's share negligible), ``top_z (B,)``, ``stage (B, T)``.
     An aimed-off run that slid in is aligned, not jammed; a world that never checked is not."""
-    from cmpjax.sim.tasks import peg_hole as ph
-    depth = top_z[:, None] - (peg_z - (ph.PEG_LEN - ph.PEG_ABOVE))
+    depth = top_z[:, None] - (part_z - assembly.TIP_Z)
     det = stage == pol.Stage.DETECT
-    return np.array([bool(d.any()) and float(np.percentile(x[d], 90)) >= ph.CHAMFER + ph.PEG_CHAMFER
+    return np.array([bool(d.any()) and float(np.percentile(x[d], 90)) >= assembly_parts.CHAMFER + assembly_parts.PEG_CHAMFER
                      for x, d in zip(depth, det)])
 
 
@@ -314,7 +337,7 @@ def stage_uncertainty(ctx: Context) -> dict:
     ins = d["kind"] == "insertion"
     z = d["z"]
     jam = ((d["kind"] != "insertion") & ~d["in_hole"])[:, None] & np.isin(d["stage"], [pol.Stage.EXPLORE, pol.Stage.DETECT])
-    part, V = cfg.train_part, cfg.gmm.validation_worlds
+    part, V = ctx.train_part, cfg.gmm.validation_worlds
     task = get_task(part)
     phys = task.sample_physics(ctx.key_for("gmm_validation"), V, cfg.eval.condition)
     knobs = stack_knobs([METHODS.get("umpc_art_r").load_impl().knobs(cfg)] * V)
@@ -346,8 +369,8 @@ def completion_time(tcp_z, top_z, log_dt: float, depth: float) -> np.ndarray:
 
 
 def stage_eval(ctx: Context, part: str) -> dict:
-    """Every method x ``eval.trials`` worlds on ``part``, one batch (module docstring)."""
-    from cmpjax.sim.tasks import peg_hole
+    """Every method x ``eval.trials`` worlds on ``part``, one batch, with the skill of its family
+    (module docstring)."""
     cfg = ctx.cfg
     task, P, methods = get_task(part), cfg.eval.trials, list(cfg.eval.methods)
     cond = cfg.eval.condition
@@ -361,14 +384,14 @@ def stage_eval(ctx: Context, part: str) -> dict:
     log_dt = every * task.control_dt
     top = hole_top(task, phys)
     tcp = np.asarray(lg.tcp_pos)
-    t_done = completion_time(tcp[..., 2], top[:, 2], log_dt, peg_hole.INSERT_DEPTH)
+    t_done = completion_time(tcp[..., 2], top[:, 2], log_dt, assembly.INSERT_DEPTH)
     force = np.asarray(lg.contact_force)[..., 0]
     peak = np.asarray(res.event_state.peak_n)
     attempts = np.asarray(lg.aux["attempt"]).max(1)
-    assembled = top - np.array([0.0, 0.0, peg_hole.INSERT_DEPTH])
+    assembled = top - np.array([0.0, 0.0, assembly.INSERT_DEPTH])
     goal_dist = np.linalg.norm(tcp - assembled[:, None], axis=-1)
     method = np.repeat(methods, P)
-    atomic_savez(ctx.path(f"eval_{part}.npz"), method=method, trial=np.tile(np.arange(P), len(methods)), success=ok,
+    atomic_savez(ctx.eval_path(part), method=method, trial=np.tile(np.arange(P), len(methods)), success=ok,
                  outcome=np.array(names), completion_s=t_done, peak=peak, retrievals=attempts, force=force.astype(np.float32),
                  goal_dist=goal_dist.astype(np.float32), stage=np.asarray(lg.aux["stage"], np.int8),
                  S=np.asarray(lg.aux["S"], np.float32), K_z=np.asarray(lg.aux["K_z"], np.float32), log_dt=log_dt)
@@ -387,25 +410,31 @@ def stage_eval(ctx: Context, part: str) -> dict:
 # ------------------------------------------------------------------------------------------------
 # The run
 # ------------------------------------------------------------------------------------------------
+TRAINING_STAGES = (("demo", stage_demo, "demo.npz"), ("skill", stage_skill, "skill.npz"),
+                   ("assist", stage_assist, "assist.npz"), ("classifier", stage_classifier, "classifier.npz"),
+                   ("uncertainty", stage_uncertainty, "uncertainty.npz"))
+
+
 def stage_plan(cfg: UMPCARTConfig) -> list[str]:
-    return ["demo", "skill", "assist", "classifier", "uncertainty", *(f"eval_{p}" for p in cfg.eval.parts)]
+    return [*(f"{name}_{t}" for t in cfg.trainers for name, _, _ in TRAINING_STAGES),
+            *(f"eval_{p}" for p in cfg.eval.parts)]
 
 
 def run_pipeline(cfg: UMPCARTConfig, run_dir: str, stages: hstages.StageRunner, log: Callable[[str], None] = print) -> dict:
     """Run (or resume) every stage; returns the results dict also written to ``metrics.json``."""
     from cmpjax.methods.umpc_art.report import render_report
     ctx = Context(cfg, run_dir, log)
-    log(f"[umpc_art] trained on {cfg.train_part}; backend {ctx.backend_kind} on {ctx.device}; "
+    log(f"[umpc_art] trained on {', '.join(cfg.trainers)}; backend {ctx.backend_kind} on {ctx.device}; "
         f"{len(cfg.eval.methods)} methods x {cfg.eval.trials} trials on {', '.join(cfg.eval.parts)} ({cfg.eval.condition})")
     step = stages.run
-    results: dict = {"demo": step("demo", lambda: stage_demo(ctx), ["data/demo.npz"]),
-                     "skill": step("skill", lambda: stage_skill(ctx), ["data/skill.npz"]),
-                     "assist": step("assist", lambda: stage_assist(ctx), ["data/assist.npz"]),
-                     "classifier": step("classifier", lambda: stage_classifier(ctx), ["data/classifier.npz"]),
-                     "uncertainty": step("uncertainty", lambda: stage_uncertainty(ctx), ["data/uncertainty.npz"])}
+    results: dict = {"training": {}}
+    for t in cfg.trainers:
+        tctx = ctx.trained_on(t)
+        results["training"][t] = {name: step(f"{name}_{t}", lambda fn=fn: fn(tctx), [f"data/{t}/{out}"])
+                                  for name, fn, out in TRAINING_STAGES}
     results["eval"] = {p: step(f"eval_{p}", lambda p=p: stage_eval(ctx, p), [f"data/eval_{p}.npz"])
                        for p in cfg.eval.parts}
-    info = {"train_part": cfg.train_part, "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg.seed}
+    info = {"train_parts": list(cfg.trainers), "backend": ctx.backend_kind, "device": ctx.device, "seed": cfg.seed}
     md = render_report(run_dir, cfg, info, results)
     log(md)
     return results

@@ -47,6 +47,14 @@ class TaskSpec:
         return ("nominal", self.challenging)
 
 
+# uMPC-ART's parts (sim/tasks/assembly_parts.py), each held in a compliant grasp, 0.5 mm clearance.
+_ASSEMBLY = (*((f"cyl{d}", f"peg_cyl{d}", f"insert a {d} mm cylinder peg into its hole") for d in (8, 12, 16)),
+             *((f"sq{d}", f"peg_sq{d}", f"insert a {d} mm square (orthogonal) peg into its hole") for d in (8, 12, 16)),
+             *((f"gear{d}", f"gear_{d}", f"put a {d} mm gear onto its 10 mm shaft") for d in (20, 40, 60)),
+             ("plug2", "plug_2prong", "insert a 2-prong plug into its socket"),
+             ("plug3", "plug_3prong", "insert a 3-prong plug into its socket"),
+             ("bearing", "brake_bearing", "put the wheel bearing (30 mm bore) onto the spindle"),
+             ("disc", "brake_disc", "put the wheel disc (60 mm bore) onto the wheel hub"))
 TASKS: Registry[TaskSpec] = Registry("task")
 for _spec in (
     TaskSpec("boxflip", "gipd", "boxflip:BoxFlip", "BoxFlipExpert", "heavy", "contact",
@@ -61,9 +69,8 @@ for _spec in (
              "peel a glued shoe sole off with the FR3 holding its tab"),
     TaskSpec("foam", "dq_cmp", "foam:FoamInBox", "FoamExpert", "stiff_foam", "motion",
              "two FR3s bend a stiff foam strip into a U and lower it into a box"),
-    *(TaskSpec(f"peg_{p}", "umpc_art", "peg_hole:PegInHole", "PegExpert", "uncertain", "motion",
-               f"insert a {p[3:]} mm cylinder peg, held in a compliant grasp, into a 0.5 mm clearance hole",
-               scene_args=(p,)) for p in ("cyl8", "cyl12", "cyl16")),
+    *(TaskSpec(name, "umpc_art", "assembly:Assembly", "PegExpert", "uncertain", "motion", what, scene_args=(part,))
+      for part, name, what in _ASSEMBLY),
 ):
     TASKS.register(_spec)
 
