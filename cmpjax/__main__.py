@@ -19,7 +19,7 @@ def list_registries() -> str:
     lines = ["tasks (cmpjax.sim.tasks.TASKS):"]
     for t in TASKS:
         lines.append(f"  {t.name:<{w}}  [{t.paper}] {t.description}; conditions {', '.join(t.conditions)}; "
-                     f"run: python experiments/{t.paper}_{t.name}.py")
+                     f"run: python {t.command}")
     lines.append("methods (cmpjax.methods.METHODS):")
     for m in METHODS:
         lines.append(f"  {m.name:<{w}}  [{m.paper} {m.role}] {m.display}: {m.description}")

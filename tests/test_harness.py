@@ -313,6 +313,8 @@ def test_registries_list_and_refuse_unknown_names():
     text = list_registries()
     for name in (*TASKS.names(), *METHODS.names()):
         assert f"  {name} " in text
+    for spec in TASKS:   # the command it names runs a file that exists
+        assert os.path.isfile(spec.command.split()[0]), spec.command
     assert METHODS.names(paper="gipd") == ("gipd", "acp", "dp")
     assert METHODS.get("gipd").role == "method" and {METHODS.get(m).role for m in ("acp", "dp")} == {"baseline"}
     with pytest.raises(ValueError, match="unknown task 'box'; known: boxflip"):

@@ -255,16 +255,18 @@ def test_yaw_error_only_where_the_yaw_matters():
                                        [[1.0, 0.0, 0.0, 0.0]] * 4)
 
 
-@pytest.mark.parametrize("part", ["gear40", "plug3"])
-def test_a_goal_error_beyond_the_chamfer_defeats_a_blind_ring_and_plug(part):
+@pytest.mark.parametrize("part, loose", [("gear40", 0.006), ("plug3", 0.004)])
+def test_a_goal_error_beyond_the_chamfer_defeats_a_blind_ring_and_plug_unless_loose(part, loose):
     """The blind insertion at the known goal: the ring goes onto its shaft and the plug (its socket
     turned 3 deg, which the chamfers and the grasp's yaw absorb) into its socket when the goal is
-    right, and each lands on the mating face 2.5 mm off, pressing there (a jam)."""
-    task = ph.Assembly(part)
-    phys = _worlds(task, [[0.0, 0.0], [0.0, 0.0025]])
-    if task.spec.yaw_matters:
-        bq = np.asarray(phys.model["body_quat"]).copy()
-        bq[:, task.model().body("fixture").id] = [math.cos(math.radians(1.5)), 0.0, 0.0, math.sin(math.radians(1.5))]
-        phys = phys.replace(model={**phys.model, "body_quat": jnp.asarray(bq)})
-    ok, names = task.trial_outcomes(_blind(task, phys))
-    assert names == ["success", "jam"], names
+    right, and each lands on the mating face 2.5 mm off, pressing there (a jam); with a ``loose``
+    clearance (4-6 mm) the same error goes in."""
+    def run(task, errors):
+        phys = _worlds(task, errors)
+        if task.spec.yaw_matters:
+            bq = np.asarray(phys.model["body_quat"]).copy()
+            bq[:, task.model().body("fixture").id] = [math.cos(math.radians(1.5)), 0.0, 0.0, math.sin(math.radians(1.5))]
+            phys = phys.replace(model={**phys.model, "body_quat": jnp.asarray(bq)})
+        return task.trial_outcomes(_blind(task, phys))[1]
+    assert run(ph.Assembly(part), [[0.0, 0.0], [0.0, 0.0025]]) == ["success", "jam"]
+    assert run(ph.Assembly(part, clearance=loose), [[0.0, 0.0025]]) == ["success"]

@@ -28,6 +28,8 @@ class TaskSpec:
       interaction: which axis carries the correction (GIPD Table I): ``"contact"`` (support along
         the reaction, the executor searches) or ``"motion"`` (resistance along progress).
       description: one line for ``python -m cmpjax list``.
+      experiment: the command line (after ``python``) that runs its paper's experiment on it;
+        default ``experiments/<paper>_<name>.py``.
     """
     name: str
     paper: str
@@ -37,6 +39,11 @@ class TaskSpec:
     interaction: Literal["contact", "motion"]
     description: str
     scene_args: tuple = ()
+    experiment: str = ""
+
+    @property
+    def command(self) -> str:
+        return self.experiment or f"experiments/{self.paper}_{self.name}.py"
 
     def make_scene(self):
         module, cls = self.scene.split(":")
@@ -69,8 +76,8 @@ for _spec in (
              "peel a glued shoe sole off with the FR3 holding its tab"),
     TaskSpec("foam", "dq_cmp", "foam:FoamInBox", "FoamExpert", "stiff_foam", "motion",
              "two FR3s bend a stiff foam strip into a U and lower it into a box"),
-    *(TaskSpec(name, "umpc_art", "assembly:Assembly", "PegExpert", "uncertain", "motion", what, scene_args=(part,))
-      for part, name, what in _ASSEMBLY),
+    *(TaskSpec(name, "umpc_art", "assembly:Assembly", "PegExpert", "uncertain", "motion", what, scene_args=(part,),
+               experiment=f"experiments/umpc_art_assembly.py eval.parts=[{name}]") for part, name, what in _ASSEMBLY),
 ):
     TASKS.register(_spec)
 
