@@ -28,7 +28,9 @@ pytest_plugins = ("xdist_crash_rerun",)     # a test whose worker crashed runs o
 # XLA's CPU compiler recurses deeply on large programs, and a worker died inside it in five suite
 # runs (segfaults in compile and in the compilation cache's write, an abort in executable.serialize;
 # docs/results/test_suite.md). A stack overflow on the main thread's 8 MB stack would do that, so
-# its limit is raised to 256 MB (checked as the stack grows). That alone did not stop the crashes.
+# its limit is raised to 256 MB (checked as the stack grows). That alone did not stop the crashes;
+# the memory mappings that compiled programs keep (released after each module, below) are the
+# likelier cause.
 _soft, _hard = resource.getrlimit(resource.RLIMIT_STACK)
 _want = 256 << 20
 if _soft != resource.RLIM_INFINITY and _soft < _want:
@@ -42,6 +44,16 @@ if "PYTEST_XDIST_WORKER" not in os.environ and compile_cache.ENV not in os.envir
 else:
     _SUITE_CACHE = None
 compile_cache.enable()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """After each test module, drop the programs it compiled (``compile_cache.release``). A worker
+    runs many modules, and each compiled program holds hundreds of memory mappings: a worker that
+    kept them all reached ``vm.max_map_count`` (65530) and died inside XLA's compiler. Programs a
+    later module needs load from the suite's compilation cache."""
+    yield
+    compile_cache.release()
 
 
 def pytest_unconfigure(config):

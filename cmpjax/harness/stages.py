@@ -2,9 +2,11 @@
 
 ``StageRunner.run(name, fn, outputs)`` returns the stored result of a finished stage or calls
 ``fn()``, checks that it wrote its declared ``outputs`` (paths relative to the run folder), and
-records ``{"result", "wall_s", "outputs", "finished"}`` atomically. A stage killed halfway is
-not recorded: every file is written atomically (``cmpjax.io.runs``), so what it leaves is either
-absent or whole, and ``--resume`` runs it again. ``rerun`` names stages to run again on resume;
+records ``{"result", "wall_s", "outputs", "finished"}`` atomically. After each stage it drops the
+programs the stage compiled from memory (:func:`cmpjax.io.compile_cache.release`: over a long run
+they would exhaust the process's memory mappings; the persistent cache reloads any needed again).
+A stage killed halfway is not recorded: every file is written atomically (``cmpjax.io.runs``), so
+what it leaves is either absent or whole, and ``--resume`` runs it again. ``rerun`` names stages to run again on resume;
 they and every stage recorded after them are dropped (later stages may depend on them).
 """
 from __future__ import annotations
@@ -18,6 +20,7 @@ import sys
 import time
 from typing import Any, Callable, Iterable, Sequence
 
+from cmpjax.io import compile_cache
 from cmpjax.io.runs import atomic_write_json, to_jsonable
 
 
@@ -79,7 +82,10 @@ class StageRunner:
             self.log(f"{where} {name}: outputs {missing} are missing, running it again")
         self.log(f"{where} {name} (run time {time.time() - self.t0:.0f} s)")
         t = time.time()
-        result = to_jsonable(fn())
+        try:
+            result = to_jsonable(fn())
+        finally:
+            compile_cache.release()     # a long run must not accumulate every stage's programs
         missing = [o for o in outputs if not os.path.exists(os.path.join(self.run_dir, o))]
         if missing:
             raise RunError(f"stage {name!r} finished without writing its outputs {missing}")

@@ -89,3 +89,26 @@ def enable(path: str | os.PathLike | None = None, max_bytes: int = MAX_BYTES,
         prune(path, max_bytes)
     compilation_cache.reset_cache()       # re-read the settings if something compiled already
     return path
+
+
+def map_count() -> int | None:
+    """This process's memory mappings (lines of ``/proc/self/maps``); None where there is none."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def release() -> None:
+    """Drop the compiled programs this process holds in memory (``jax.clear_caches``).
+
+    Every XLA CPU executable keeps hundreds of memory mappings of its machine code (the uMPC-ART
+    grid search of 32 classifiers added 13,000), and they stay while JAX caches the program. A
+    process that keeps compiling reaches the kernel's ``vm.max_map_count`` (65530 by default),
+    where LLVM's next section allocation fails: "LLVM ERROR: Unable to allocate section memory"
+    or a segfault inside XLA's compiler (``docs/results/test_suite.md``). A program needed again
+    is recompiled, or loaded from the persistent cache when :func:`enable` turned it on.
+    """
+    import jax
+    jax.clear_caches()
