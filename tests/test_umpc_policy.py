@@ -166,3 +166,25 @@ def test_the_check_starts_where_the_exploration_left_the_ee(params):
     want = held + np.array([0.002, -0.001, 0.0])    # across n_d = -z only
     np.testing.assert_allclose(det_refs[0], want, atol=1e-6)
     np.testing.assert_allclose(det_refs[-1], want, atol=1e-6)
+
+
+def test_abort_holds_the_pose_where_it_stopped(params):
+    """Entering ABORT the held pose becomes the measured EE pose (a part the check pushed into its
+    mate stays there), not the alignment's end; it holds it from then on."""
+    step = jax.jit(lambda st, lab, p, q: pol.step(params, st, pol.Inputs(lab, p, q)))
+    st = pol.init(params, jnp.array([0.4, 0.0, 0.2]), jnp.array([1.0, 0, 0, 0]))
+    p, q = st.p_hold, st.q_hold
+    sunk = jnp.array([0.0005, 0.0, -0.004])          # the check pushed the part 4 mm in
+    refs = []
+    for _ in range(400):
+        st, out = step(st, jnp.asarray(-1), p, q)
+        p = out.p_ref + (sunk if int(out.stage) == S.DETECT else 0.0)
+        q = out.q_ref
+        if int(out.stage) == S.ABORT:
+            refs.append(np.asarray(out.p_ref))
+        if len(refs) == 5:
+            break
+    assert len(refs) == 5, "never aborted"
+    np.testing.assert_allclose(np.asarray(st.p_hold), refs[0], atol=0)
+    np.testing.assert_allclose(refs, np.tile(refs[0], (5, 1)), atol=0)
+    assert refs[0][2] < float(params.align.pose.position.goal[2]) - 0.003     # below the alignment's end

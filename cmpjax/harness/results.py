@@ -78,7 +78,10 @@ def comparison_figure(cells: Mapping[str, Mapping[str, dict]], path: str, title:
     names = names or {}
     conds = list(cells)
     methods = list(dict.fromkeys(m for c in conds for m in cells[c]))
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    n_bars = sum(len(cells[c]) for c in conds)
+    many = n_bars > 12                  # then one rotated line per bar, and a wider right panel
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10 + (0.22 * n_bars if many else 0), 3.8 + (1.6 if many else 0)),
+                                  gridspec_kw={"width_ratios": [1, 1 + (0.05 * n_bars if many else 0)]})
     w = 0.8 / max(1, len(conds))
     for j, c in enumerate(conds):
         ms = [m for m in methods if m in cells[c]]
@@ -89,14 +92,16 @@ def comparison_figure(cells: Mapping[str, Mapping[str, dict]], path: str, title:
         rate = k / n
         ax.bar(x, rate, w, label=c, alpha=0.8)
         ax.errorbar(x, rate, yerr=[rate - ci[:, 0], ci[:, 1] - rate], fmt="none", ecolor="k", capsize=3)
-    ax.set_xticks(range(len(methods)), [names.get(m, m) for m in methods])
+    ax.set_xticks(range(len(methods)), [names.get(m, m) for m in methods], rotation=30 if many else 0,
+                  ha="right" if many else "center", fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate (95% Wilson interval)")
-    ax.legend(title="condition")
+    ax.legend(title="condition", fontsize=7 if many else None)
     ax.grid(axis="y", alpha=0.3)
     reasons = sorted({r for c in conds for m in cells[c] for r in cells[c][m]["reasons"]},
                      key=lambda r: (r != "success", r))
-    labels = [f"{names.get(m, m)}\n{c}" for c in conds for m in methods if m in cells[c]]
+    sep = " | " if many else "\n"
+    labels = [f"{names.get(m, m)}{sep}{c}" for c in conds for m in methods if m in cells[c]]
     bottom = np.zeros(len(labels))
     failures = iter(FAILURE_COLOURS * (1 + len(reasons) // len(FAILURE_COLOURS)))
     for r in reasons:
@@ -105,7 +110,7 @@ def comparison_figure(cells: Mapping[str, Mapping[str, dict]], path: str, title:
         ax2.bar(range(len(labels)), frac, 0.7, bottom=bottom, label=r,
                 color="tab:green" if r == "success" else next(failures))
         bottom += frac
-    ax2.set_xticks(range(len(labels)), labels, fontsize=8)
+    ax2.set_xticks(range(len(labels)), labels, fontsize=7 if many else 8, rotation=90 if many else 0)
     ax2.set_ylabel("fraction of trials")
     ax2.set_ylim(0, 1.05)
     ax2.legend(title="outcome", fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))

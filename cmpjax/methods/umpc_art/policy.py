@@ -4,7 +4,8 @@ Stages (``Stage``): ALIGN (alignment wDMP) -> EXPLORE (jiggling about the estima
 direction, eq. 10) -> DETECT (logistic jiggling along the assembly axis, eq. 12, while the
 DDVFA output is watched) -> INSERT (insertion wDMP) -> DONE. If DETECT ends without a confirmed
 alignment, the policy retrieves: RETREAT (back off along ``-n_d``) and redoes steps 1-3; after
-``max_retries`` failed attempts (1 in the paper) it goes to ABORT. DONE and ABORT hold the pose.
+``max_retries`` failed attempts (1 in the paper) it goes to ABORT. DONE holds the insertion's end,
+ABORT the pose measured when it began (the robot stops where it is).
 
 Per control tick, :func:`step` takes the (median-filtered) DDVFA label and the measured EE pose
 and returns the stage references for the AMPC: the pose reference, the stage wrench
@@ -231,6 +232,11 @@ def step(params: Params, state: State, inputs: Inputs) -> tuple[State, Outputs]:
     p_hold = jnp.where(retreat_done, p_retreat, p_hold)
     across = jnp.eye(3) - jnp.outer(n_d, n_d)
     p_hold = jnp.where(changed & (nxt == Stage.DETECT), p_hold + across @ (p_ee - p_hold), p_hold)
+    # ABORT stops where the EE is: holding the alignment's end instead lifted a part that the check
+    # had pushed into its mate back out (docs/results/umpc_art_assembly.md).
+    enter_abort = changed & (nxt == Stage.ABORT)
+    p_hold = jnp.where(enter_abort, p_ee, p_hold)
+    q_hold = jnp.where(enter_abort, q_ee, q_hold)
 
     new = State(stage=nxt, t_stage=jnp.where(changed, 0.0, t_st).astype(state.t_stage.dtype), t=t_abs,
                       attempt=state.attempt + retry.astype(jnp.int32), n_aligned=jnp.where(changed, 0, n_al),
