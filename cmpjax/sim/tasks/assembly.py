@@ -10,7 +10,7 @@ collide; MuJoCo's multi-point convex contacts (on by default) let a flat face re
 
 The grasp is compliant, as a parallel gripper holding a part: the part hangs from the gripper
 (``GRIP_Z`` below the flange) on two slides (x, y) and two hinges (about x and y) of the tool frame
-with springs ``GRASP_K`` [N/m] and ``GRASP_KR`` [Nm/rad] (critically damped), and a parts whose yaw
+with springs ``GRASP_K`` [N/m] and ``GRASP_KR`` [Nm/rad] (critically damped), and a part whose yaw
 matters (square pegs, plugs) also on a hinge about the tool axis (``GRASP_KR_Z``), so a jammed part
 tilts and shifts in the fingers and every contact reaches the arm's joints, and so the sensed
 wrench. The TCP (site ``tcp``) is the part's tip (its lowest face on its axis: a peg's tip, the
