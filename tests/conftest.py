@@ -49,7 +49,7 @@ compile_cache.enable()
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """After each test module, drop the programs it compiled (``compile_cache.release``). A worker
-    runs many modules, and each compiled program holds hundreds of memory mappings: a worker that
+    runs many modules, and each compiled program holds memory mappings: a worker that
     kept them all reached ``vm.max_map_count`` (65530) and died inside XLA's compiler. Programs a
     later module needs load from the suite's compilation cache."""
     yield

@@ -6,8 +6,9 @@ records ``{"result", "wall_s", "outputs", "finished"}`` atomically. After each s
 programs the stage compiled from memory (:func:`cmpjax.io.compile_cache.release`: over a long run
 they would exhaust the process's memory mappings; the persistent cache reloads any needed again).
 A stage killed halfway is not recorded: every file is written atomically (``cmpjax.io.runs``), so
-what it leaves is either absent or whole, and ``--resume`` runs it again. ``rerun`` names stages to run again on resume;
-they and every stage recorded after them are dropped (later stages may depend on them).
+what it leaves is either absent or whole, and ``--resume`` runs it again. ``rerun`` names stages to
+run again on resume; they and every stage recorded after them are dropped (later stages may depend
+on them).
 """
 from __future__ import annotations
 

@@ -103,8 +103,8 @@ def map_count() -> int | None:
 def release() -> None:
     """Drop the compiled programs this process holds in memory (``jax.clear_caches``).
 
-    Every XLA CPU executable keeps hundreds of memory mappings of its machine code (the uMPC-ART
-    grid search of 32 classifiers added 13,000), and they stay while JAX caches the program. A
+    Every XLA CPU executable keeps memory mappings of its machine code (a few for a small program;
+    the uMPC-ART grid search of 32 classifiers added 13,000), and they stay while JAX caches it. A
     process that keeps compiling reaches the kernel's ``vm.max_map_count`` (65530 by default),
     where LLVM's next section allocation fails: "LLVM ERROR: Unable to allocate section memory"
     or a segfault inside XLA's compiler (``docs/results/test_suite.md``). A program needed again

@@ -167,7 +167,7 @@ def tile_physics(physics, reps: int):
 
 
 def hole_top(task, physics) -> np.ndarray:
-    """``(B, 3)`` each world's true hole top centre (the ``hole`` body's position)."""
+    """``(B, 3)`` each world's true mating-face centre (the ``fixture`` body's position)."""
     return np.asarray(physics.model["body_pos"])[:, task.model("nominal").body("fixture").id, :]
 
 

@@ -28,22 +28,20 @@ def training_line(train_part: str, r: dict) -> str:
             f"jammed runs' contact; median S on the insertions {unc['S_insertion']:.3f}.")
 
 
-def contact_force_per_trial(run_dir: str, part_names, method: str) -> np.ndarray:
-    """The mean contact force while in contact (> 0.5 N) [N] of each trial of ``method`` on
-    ``part_names`` that touched at all."""
-    f = np.concatenate([(d := load_npz(os.path.join(run_dir, "data", f"eval_{p}.npz")))["force"][d["method"] == method]
-                        for p in part_names])
+def contact_force_per_trial(trials: list[dict], method: str) -> np.ndarray:
+    """The mean contact force while in contact (> 0.5 N) [N] of each trial of ``method`` in the
+    saved ``eval_<part>.npz`` contents ``trials`` that touched at all."""
+    f = np.concatenate([d["force"][d["method"] == method] for d in trials])
     touching = f > 0.5
     return (np.where(touching, f, 0.0).sum(1) / np.maximum(touching.sum(1), 1))[touching.any(1)]
 
 
-def pooled_forces(run_dir: str, part_names, methods) -> dict:
+def pooled_forces(trials: list[dict], methods) -> dict:
     """Per method, over the trials of every part (the paper's Fig. 7 inset): the mean contact force
     and the peak force [N], each as ``hresults.mean_ci``."""
-    peak = {m: np.concatenate([(d := load_npz(os.path.join(run_dir, "data", f"eval_{p}.npz")))["peak"][d["method"] == m]
-                               for p in part_names]) for m in methods}
-    return {m: {"contact": hresults.mean_ci(contact_force_per_trial(run_dir, part_names, m)),
-                "peak": hresults.mean_ci(peak[m])} for m in methods}
+    return {m: {"contact": hresults.mean_ci(contact_force_per_trial(trials, m)),
+                "peak": hresults.mean_ci(np.concatenate([d["peak"][d["method"] == m] for d in trials]))}
+            for m in methods}
 
 
 def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
@@ -68,7 +66,8 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
     groups = {f: [p for p in ev if family[p] == f] for f in dict.fromkeys(family.values())}
     count = lambda m, ps: (sum(ev[p]["cells"][m]["success"] for p in ps), sum(ev[p]["cells"][m]["n"] for p in ps))  # noqa: E731
     sub = [f"{f} ({len(ps)} parts)" for f, ps in groups.items()] if len(groups) > 1 else []
-    force = pooled_forces(run_dir, list(ev), methods)
+    trials = {p: load_npz(os.path.join(run_dir, "data", f"eval_{p}.npz")) for p in ev}
+    force = pooled_forces(list(trials.values()), methods)
     parts.append("### Table 3: overall\n\n" + tables.markdown_table(
         ["Method", *sub, "Overall", "Retrievals per trial", "Mean contact force [N]", "Peak force [N]"],
         [[names[m], *(sc(*count(m, ps)) for ps in groups.values() if sub), sc(*count(m, list(ev))),
@@ -84,20 +83,21 @@ def render_report(run_dir: str, cfg, info: dict, results: dict) -> str:
     if cfg.eval.plot:
         hresults.comparison_figure(cells, os.path.join(run_dir, "outcomes.png"),
                                    f"uMPC-ART assembly ({cfg.eval.condition}): success per part", names)
-        fig7(run_dir, groups, methods, names, os.path.join(run_dir, "fig7.png"))
+        fig7({f: [trials[p] for p in ps] for f, ps in groups.items()}, groups, methods, names,
+             os.path.join(run_dir, "fig7.png"))
         for p in ev:
             fig8(run_dir, p, methods, names, os.path.join(run_dir, f"fig8_{p}.png"))
     return md
 
 
-def fig7(run_dir: str, groups: dict, methods, names: dict, path: str) -> None:
-    """Fig. 7: per task family (``groups``: family -> parts) and method, the distribution over
-    trials of the mean contact force while in contact."""
+def fig7(trials: dict, groups: dict, methods, names: dict, path: str) -> None:
+    """Fig. 7: per task family (``groups``: family -> parts; ``trials``: family -> those parts'
+    saved trials) and method, the distribution over trials of the mean contact force in contact."""
     import matplotlib.pyplot as plt
     from cmpjax.eval.plots import save_png
     fig, ax = plt.subplots(1, len(groups), figsize=(4.5 * len(groups), 3.6), squeeze=False)
     for a, (family, ps) in zip(ax[0], groups.items()):
-        a.boxplot([contact_force_per_trial(run_dir, ps, m) for m in methods], showfliers=False)
+        a.boxplot([contact_force_per_trial(trials[family], m) for m in methods], showfliers=False)
         a.set_xticks(range(1, len(methods) + 1), [names[m] for m in methods], rotation=30, fontsize=8)
         a.set_ylabel("mean contact force [N]")
         a.set_title(f"{family}: {', '.join(ps)}", fontsize=8)

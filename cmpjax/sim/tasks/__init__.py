@@ -54,8 +54,9 @@ class TaskSpec:
         return ("nominal", self.challenging)
 
 
-# uMPC-ART's parts (sim/tasks/assembly_parts.py), each held in a compliant grasp, 0.5 mm clearance.
-_ASSEMBLY = (*((f"cyl{d}", f"peg_cyl{d}", f"insert a {d} mm cylinder peg into its hole") for d in (8, 12, 16)),
+# uMPC-ART's parts (sim/tasks/assembly_parts.py), each held in a compliant grasp, 0.5 mm clearance:
+# (part, registered task name, description); the scene takes its name from here.
+ASSEMBLY_TASKS = (*((f"cyl{d}", f"peg_cyl{d}", f"insert a {d} mm cylinder peg into its hole") for d in (8, 12, 16)),
              *((f"sq{d}", f"peg_sq{d}", f"insert a {d} mm square (orthogonal) peg into its hole") for d in (8, 12, 16)),
              *((f"gear{d}", f"gear_{d}", f"put a {d} mm gear onto its 10 mm shaft") for d in (20, 40, 60)),
              ("plug2", "plug_2prong", "insert a 2-prong plug into its socket"),
@@ -77,7 +78,7 @@ for _spec in (
     TaskSpec("foam", "dq_cmp", "foam:FoamInBox", "FoamExpert", "stiff_foam", "motion",
              "two FR3s bend a stiff foam strip into a U and lower it into a box"),
     *(TaskSpec(name, "umpc_art", "assembly:Assembly", "PegExpert", "uncertain", "motion", what, scene_args=(part,),
-               experiment=f"experiments/umpc_art_assembly.py eval.parts=[{name}]") for part, name, what in _ASSEMBLY),
+               experiment=f"experiments/umpc_art_assembly.py eval.parts=[{name}]") for part, name, what in ASSEMBLY_TASKS),
 ):
     TASKS.register(_spec)
 

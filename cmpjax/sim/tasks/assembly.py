@@ -47,16 +47,13 @@ from flax import struct
 
 from cmpjax.geometry import quaternion
 from cmpjax.sim import robots
+from cmpjax.sim.tasks import ASSEMBLY_TASKS
 from cmpjax.sim.tasks import assembly_parts as ap
 from cmpjax.sim.tasks.assembly_parts import CLEARANCE, HOLE_BLOCK, HOLE_DEPTH, HOLE_WALL, PARTS
 from cmpjax.sim.tasks.base import Task
 from cmpjax.sim.tasks.scene import new_spec, resolve_condition
 from cmpjax.sim.types import Events, PhysicsParams, SensorSpec, SimObs
 
-# The registered task of each part (cmpjax.sim.tasks.TASKS).
-TASK_NAMES = {**{p: f"peg_{p}" for p in PARTS if p.startswith(("cyl", "sq"))},
-              **{f"gear{d}": f"gear_{d}" for d in (20, 40, 60)},
-              "plug2": "plug_2prong", "plug3": "plug_3prong", "bearing": "brake_bearing", "disc": "brake_disc"}
 HOLE_XY, HOLE_TOP = (0.5, 0.0), 0.05
 GRIP_Z = 0.06                                  # grasp point below the flange, along the tool z
 TIP_Z = 0.04                                   # the part's tip below the grasp point
@@ -119,7 +116,7 @@ class Assembly(Task):
         if not -0.5 * self.diameter < self.clearance < self.diameter:
             raise ValueError(f"clearance must be in (-size/2, size) m (size {self.diameter} m), got {clearance!r}")
         self.family = self.spec.family
-        self.name = TASK_NAMES[part]
+        self.name = next(name for p, name, _ in ASSEMBLY_TASKS if p == part)   # its registry name
         self.grasp_axes = ("x", "y", "rx", "ry") + (("rz",) if self.spec.yaw_matters else ())
         self.sensors = SensorSpec(tracked_bodies=("part", "fixture"),
                                   tracked_joints=tuple(f"grasp_{a}" for a in self.grasp_axes),

@@ -214,8 +214,3 @@ def add_plate(body, holes, half: float, depth: float, extent: float, **kw) -> No
         for k in range(4):
             _chamfer_box(body, fixture_frame, k * math.pi / 2, half, half + c, centre, **kw)
 
-
-def hole_half_width(spec: PartSpec, clearance: float) -> float:
-    """The inscribed radius (half side) of a prong's hole: half the prong's size plus half the
-    diametral clearance [m]."""
-    return (spec.size + clearance) / 2
