@@ -16,8 +16,9 @@ from cmpjax.sim.tasks import TASKS, get_task
 _FAST_ASSEMBLY = {("peg_cyl12", "nominal"), ("plug_3prong", "nominal"), ("brake_bearing", "nominal")}
 _SLOW = {("lego", "diagonal")} | {(t.name, c) for t in TASKS if t.paper == "umpc_art" for c in t.conditions
                                   if (t.name, c) not in _FAST_ASSEMBLY}
+# CRP's hand tasks have no arm expert (their teleoperator is tested in test_crp_hand.py).
 CASES = [pytest.param(t.name, c, marks=pytest.mark.slow if (t.name, c) in _SLOW else ()) for t in TASKS
-         for c in t.conditions]
+         if t.paper != "crp" for c in t.conditions]
 
 
 @pytest.mark.parametrize("name, condition", CASES)

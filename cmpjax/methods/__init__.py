@@ -37,7 +37,7 @@ class MethodSpec:
 
 
 def _load_entries() -> None:
-    for paper in ("gipd", "dq_cmp", "tank_kmp", "umpc_art"):
+    for paper in ("gipd", "dq_cmp", "tank_kmp", "umpc_art", "crp"):
         importlib.import_module(f"cmpjax.methods.{paper}.entries")
 
 

@@ -90,3 +90,44 @@ def measured_current(p: CurrentModelParams, tau_joint, q, qd, key=None, tau_dyn=
         eps = p.noise_std * jax.random.normal(key, shape, jnp.result_type(tau_joint, float))
     need = tau_joint + friction(p, qd) + tau_dyn + bias_torque(p, q, tau_gravity, tau_backlash) - eps
     return p.I0 + need / (p.eta * p.r * p.k_tau)
+
+
+@struct.dataclass
+class SensorParams:
+    """What the motor driver adds to the current it reports (CRP eq. 24's ``eps^I``).
+
+    Attributes:
+      quant_step: current resolution [A] (a Dynamixel XC330 reports in 2.69 mA steps).
+      spike_prob: chance per joint and frame of an isolated communication / PWM spike.
+      spike_amp: a spike's magnitude [A] (its sign is random).
+    """
+
+    quant_step: jnp.ndarray = 0.00269
+    spike_prob: jnp.ndarray = 0.002
+    spike_amp: jnp.ndarray = 0.2
+
+
+def sensed_current(p: CurrentModelParams, s: SensorParams, tau_motor, q, qd, key) -> jnp.ndarray:
+    """The current a hand's motor driver reports while its actuator delivers ``tau_motor``.
+
+    ``tau_motor`` is the simulated actuator torque at the joint, i.e. ``eta r k_tau (I - I0)`` of eq.
+    19, before the joint's friction and cable spring (which the simulation applies to the joint:
+    eqs. 20-22 hold there by construction). So the current is :func:`measured_current` of the net
+    joint torque ``tau_motor - tau_fric - tau_cable`` (the friction and cable terms cancel), with
+    the torque noise ``eps`` of eq. 20, then the driver's quantisation and spikes (eq. 24).
+
+    Args:
+      tau_motor, q, qd: ``(..., n_j)`` [Nm, rad, rad/s].  key: a PRNG key (noise and spikes).
+
+    Returns:
+      ``(..., n_j)`` reported current [A].
+    """
+    tau_motor = jnp.asarray(tau_motor)
+    k_eps, k_spike, k_sign = jax.random.split(key, 3)
+    tau_joint = tau_motor - friction(p, qd) - bias_torque(p, q)
+    I = measured_current(p, tau_joint, q, qd, key=k_eps)
+    spike = jax.random.bernoulli(k_spike, s.spike_prob, I.shape)
+    sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, I.shape), 1.0, -1.0)
+    I = I + jnp.where(spike, sign * s.spike_amp, 0.0)
+    step = jnp.asarray(s.quant_step, I.dtype)
+    return jnp.where(step > 0, jnp.round(I / jnp.where(step > 0, step, 1.0)) * step, I)

@@ -21,6 +21,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from cmpjax._checks import trailing
 from cmpjax.learn import act
 from cmpjax.methods.crp import aggregation
 from cmpjax.methods.crp.preprocess import MinMax, fit_minmax
@@ -120,7 +121,12 @@ def train(cfg: act.ACTConfig, tcfg: TrainConfig, train_data: dict, key: jax.Arra
 
 @jax.jit
 def predict_chunk(model: CRPModel, obs_window: jnp.ndarray) -> jnp.ndarray:
-    """Raw ``(..., H, obs_dim)`` window -> raw CRP chunk ``(..., K, act_dim)`` (zero style, no dropout)."""
+    """Raw ``(..., H, obs_dim)`` window -> raw CRP chunk ``(..., K, act_dim)`` (zero style, no dropout).
+
+    Raises:
+      ValueError: a window of another length or width than the model's (at trace time).
+    """
+    obs_window = trailing("obs_window", obs_window, (model.cfg.H, model.cfg.obs_dim))
     y = act.predict(model.params, model.cfg, model.obs_norm.normalize(obs_window))
     return model.act_norm.denormalize(y)
 

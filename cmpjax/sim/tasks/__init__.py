@@ -23,7 +23,8 @@ class TaskSpec:
       name: registry name, e.g. ``"boxflip"``.
       paper: the paper whose experiment it reproduces (``"gipd"``, ...).
       scene: ``"module:Class"`` under ``cmpjax.sim.tasks`` and its constructor arguments.
-      expert: ``"Class"`` in ``cmpjax.sim.experts``, the privileged scripted demonstrator.
+      expert: ``"Class"`` in ``cmpjax.sim.experts``, the privileged scripted demonstrator (CRP's hand
+        tasks: ``Teleoperator`` of ``cmpjax.methods.crp.teleop``, a person with a glove).
       challenging: the paper's challenging condition (Table IV of GIPD), one of the scene's conditions.
       interaction: which axis carries the correction (GIPD Table I): ``"contact"`` (support along
         the reaction, the executor searches) or ``"motion"`` (resistance along progress).
@@ -79,6 +80,12 @@ for _spec in (
              "two FR3s bend a stiff foam strip into a U and lower it into a box"),
     *(TaskSpec(name, "umpc_art", "assembly:Assembly", "PegExpert", "uncertain", "motion", what, scene_args=(part,),
                experiment=f"experiments/umpc_art_assembly.py eval.parts=[{name}]") for part, name, what in ASSEMBLY_TASKS),
+    TaskSpec("hand_grasp", "crp", "hand_grasp:HandScene", "Teleoperator", "free_space", "contact",
+             "a LEAP-like hand grasps and lifts ten objects of different stiffness (teleoperated)",
+             scene_args=("grasp",), experiment="experiments/crp_grasp.py"),
+    TaskSpec("bottle_hold", "crp", "hand_grasp:HandScene", "Teleoperator", "rising_load", "contact",
+             "a LEAP-like hand grasps an empty bottle and holds it while 250 g of water are poured in",
+             scene_args=("bottle",), experiment="experiments/crp_bottle.py"),
 ):
     TASKS.register(_spec)
 
