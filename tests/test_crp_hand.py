@@ -117,7 +117,7 @@ def test_teleoperator_grasps_every_object_and_an_open_hand_lifts_none():
     objs = tuple(o.name for o in GRASP_OBJECTS) * 2
     w = episodes.sample_worlds(sc, "nominal", objs, rng)
     intent = teleop.sample_intent(cfg.operator, rng, w.B)
-    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.control_dt, rng), jax.random.key(0), **KW)
+    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.info, sc.control_dt, rng), jax.random.key(0), **KW)
     r = pipeline.outcomes(cfg, w, lg, intent)
     assert r["success"].sum() >= 18, list(zip(objs, r["reason"]))
     open_hand = np.zeros(17)
@@ -126,7 +126,7 @@ def test_teleoperator_grasps_every_object_and_an_open_hand_lifts_none():
     r = pipeline.outcomes(cfg, w, lg, intent)
     assert not r["success"].any() and set(r["reason"]) == {"dropped"}
     # the raw glove (no one regularising) crushes the soft objects
-    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.control_dt, rng, regulate=False),
+    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.info, sc.control_dt, rng, regulate=False),
                       jax.random.key(0), **KW)
     r = pipeline.outcomes(cfg, w, lg, intent)
     for soft in ("grape", "foam_cup"):
@@ -139,7 +139,7 @@ def test_bottle_mass_follows_its_schedule_and_its_weight_reaches_the_lift():
     rng = np.random.default_rng(0)
     w = episodes.sample_worlds(sc, "rising_load", ("bottle",) * 3, rng)
     intent = teleop.sample_intent(cfg.operator, rng, w.B)
-    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.control_dt, rng), jax.random.key(0), **KW)
+    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.info, sc.control_dt, rng), jax.random.key(0), **KW)
     base = get_object("bottle").mass
     want = base + 0.25 * np.clip((lg.t[None] - w.pour_start[:, None]) / w.pour_time[:, None], 0, 1)
     np.testing.assert_allclose(lg.mass, want, rtol=1e-6)
@@ -182,3 +182,20 @@ def test_free_space_moves_the_object_out_of_reach():
     d.qpos[:] = q
     mujoco.mj_forward(m, d)
     assert d.xpos[m.body("object").id][1] == pytest.approx(hg.FREE_SPACE_Y)
+
+
+def test_the_hand_on_an_fr3_grasps_and_the_arm_lifts_it():
+    """mount="fr3": the FR3's seven joints on position PD hold the palm level above the table at the
+    solved grasp configuration, and the lift map raises it by the glove's 6 cm."""
+    cfg = CRPConfig(mount="fr3")
+    sc = hg.HandScene("grasp", "fr3")
+    assert sc.info.n == 23 and sc.info.hand == slice(7, 23)
+    rng = np.random.default_rng(1)
+    w = episodes.sample_worlds(sc, "nominal", ("apple", "grape", "steel_ruler"), rng)
+    intent = teleop.sample_intent(cfg.operator, rng, w.B)
+    lg = episodes.run(sc, w, teleop.Teleoperator(cfg.operator, intent, w, sc.info, sc.control_dt, rng),
+                      jax.random.key(0), **KW)
+    np.testing.assert_allclose(lg.palm_z[:, 0], hg.WRIST_Z, atol=2e-3)
+    np.testing.assert_allclose(lg.palm_z[:, -1] - lg.palm_z[:, 0], cfg.operator.lift_height, atol=5e-3)
+    r = pipeline.outcomes(cfg, w, lg, intent)
+    assert r["success"].all(), r["reason"]

@@ -15,15 +15,23 @@ joint carries the motor's viscous friction ``b``, Coulomb friction ``c`` and a c
 (``eta r k_tau (I - I0)``, eq. 19) and :func:`cmpjax.methods.crp.current_model.sensed_current` turns it
 into the measured current.
 
-The wrist is a vertical slide ``lift`` on a fixed mount: the Franka arm reduced to the lift a
-grasp needs, for speed. Its command is a position reference like the hand's (CRP eq. 6: hand and
-arm joint references).
+The hand is mounted either on a vertical slide ``lift`` (``mount="wrist"``: the Franka arm reduced
+to the lift a grasp needs, for speed) or under the flange of a Franka FR3 (``mount="fr3"``, as the
+paper's LEAP Hand on a Franka: ``cmpjax.sim.robots.add_fr3``'s kinematics and inertias, its seven
+joints on position-PD actuators with gravity compensation, the hand's palm level above the table at
+the configuration :func:`hand_info` solves by inverse kinematics). Either way the arm's commands
+are joint position references like the hand's (CRP eq. 6: hand and arm joint references); a lift
+of ``h`` metres is ``HandInfo.arm_ref(h)``, the joints that raise the palm by ``h``.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
+
 import mujoco
 import numpy as np
+
+from cmpjax.sim import robots
 
 FINGERS = ("index", "middle", "ring", "thumb")
 FINGER_JOINTS = ("abd", "mcp", "pip", "dip")
@@ -38,6 +46,10 @@ HAND_CONAFFINITY = 1
 FLEX_RANGE = (-0.1, 1.6)                # rad
 ABD_RANGE = (-0.3, 0.3)
 Q_FIST = np.array([0.0, 1.4, 1.4, 1.1] * 4)   # every finger curled (teleoperation's "close")
+MOUNTS = ("wrist", "fr3")
+FR3_BASE = (-0.45, 0.0, 0.0)            # the arm's base beside the table [m]
+FR3_KP, FR3_KD = 2000.0, 80.0           # the arm's joint PD [Nm/rad, Nm s/rad]
+PALM_BELOW_FLANGE = 0.03                # palm centre below the FR3 flange [m]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,16 +93,33 @@ class HandParams:
 @dataclasses.dataclass(frozen=True)
 class HandInfo:
     """Names and sizes of a built hand: ``joints``/``actuators`` in command order (arm first,
-    then the 16 hand joints), ``palm`` (body), ``n_arm`` (1 for the wrist lift, 7 on the FR3)."""
+    then the 16 hand joints), ``palm`` (body), ``n_arm`` (1 for the wrist lift, 7 on the FR3),
+    ``arm_home`` (the arm at the grasp) and ``arm_lift`` (joint change per metre of palm lift)."""
+    mount: str
     joints: tuple[str, ...]
     actuators: tuple[str, ...]
     palm: str
     n_arm: int
-    q_home: tuple[float, ...]
+    arm_home: tuple[float, ...]
+    arm_lift: tuple[float, ...]
 
     @property
     def n(self) -> int:
         return len(self.joints)
+
+    @property
+    def hand(self) -> slice:
+        """Where the 16 hand joints lie in a command or joint vector."""
+        return slice(self.n_arm, self.n_arm + len(HAND_JOINTS))
+
+    @property
+    def q_home(self) -> np.ndarray:
+        """The open hand with the arm at the grasp, ``(n,)``."""
+        return np.concatenate([self.arm_home, np.zeros(len(HAND_JOINTS))])
+
+    def arm_ref(self, lift) -> np.ndarray:
+        """Arm joint references that raise the palm by ``lift (B,)`` metres: ``(B, n_arm)``."""
+        return np.asarray(self.arm_home)[None] + np.asarray(lift, float)[:, None] * np.asarray(self.arm_lift)[None]
 
 
 def _geom(body, **kw):
@@ -125,10 +154,11 @@ def _add_finger(palm, finger: str, p: HandParams) -> None:
         parent = body
 
 
-def add_hand(spec: mujoco.MjSpec, parent, p: HandParams = HandParams(), pos=(0.0, 0.0, 0.0)):
-    """Add the palm and four fingers under ``parent`` (a body of ``spec``); position actuators on
-    the 16 hand joints. Returns the palm body."""
-    palm = parent.add_body(name="palm", pos=list(pos))
+def add_hand(spec: mujoco.MjSpec, parent, p: HandParams = HandParams(), pos=(0.0, 0.0, 0.0),
+             quat=(1.0, 0.0, 0.0, 0.0)):
+    """Add the palm and four fingers under ``parent`` (a body of ``spec``), gravity-compensated (a
+    real arm holds the hand's weight); position actuators on the 16 hand joints. Returns the palm."""
+    palm = parent.add_body(name="palm", pos=list(pos), quat=list(quat))
     _geom(palm, name="palm_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(PALM_HALF), mass=0.2,
           rgba=[0.3, 0.3, 0.35, 1])
     for f in FINGERS:
@@ -139,6 +169,9 @@ def add_hand(spec: mujoco.MjSpec, parent, p: HandParams = HandParams(), pos=(0.0
         a.set_to_position(kp=float(k), kv=float(p.kd * k / p.kp_flex))
         a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         a.forcerange = [-float(t), float(t)]
+    for b in spec.bodies:
+        if b.name == "palm" or b.name.startswith(FINGERS):
+            b.gravcomp = 1.0
     return palm
 
 
@@ -157,19 +190,60 @@ def add_wrist_hand(spec: mujoco.MjSpec, p: HandParams = HandParams(), wrist_z: f
     a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
     a.forcerange = [-p.lift_force, p.lift_force]
     add_hand(spec, wrist, p)
-    for b in spec.bodies:
-        if b.name == "palm" or b.name.startswith(FINGERS):
-            b.gravcomp = 1.0
     return hand_info("wrist")
 
 
-def hand_info(mount: str = "wrist") -> HandInfo:
-    """The :class:`HandInfo` of a hand on ``mount`` without building it."""
-    if mount != "wrist":
-        raise ValueError(f"unknown hand mount {mount!r}; known: 'wrist'")
-    joints = ("lift",) + HAND_JOINTS
-    return HandInfo(joints=joints, actuators=tuple(f"{j}_act" for j in joints), palm="palm", n_arm=1,
-                    q_home=(0.0,) * len(joints))
+def add_fr3_hand(spec: mujoco.MjSpec, p: HandParams = HandParams(), wrist_z: float = 0.2) -> HandInfo:
+    """The hand under the flange of an FR3 based at :data:`FR3_BASE` (``mount="fr3"``): the arm's
+    torque motors become position-PD actuators (``FR3_KP``, ``FR3_KD``, the datasheet torque limits)
+    and its links are gravity-compensated, as Franka's own controller does."""
+    robots.add_fr3(spec, tool="none", tool_mass=0.05, base_pos=FR3_BASE)
+    fr3 = robots.fr3_info(tool="none")
+    for name, j, tmax in zip(fr3.actuators, fr3.joints, fr3.tau_max):
+        a = spec.actuator(name)
+        a.set_to_position(kp=FR3_KP, kv=FR3_KD)
+        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.forcerange = [-float(tmax), float(tmax)]
+    for b in spec.bodies:
+        if b.name.startswith("fr3_"):
+            b.gravcomp = 1.0
+    # the flange points down; the palm's frame is the world's when the flange is turned 180 deg about x
+    add_hand(spec, spec.body(fr3.ee_body), p, pos=(0.0, 0.0, PALM_BELOW_FLANGE), quat=(0.0, 1.0, 0.0, 0.0))
+    return hand_info("fr3", wrist_z)
+
+
+@functools.lru_cache(maxsize=None)
+def _fr3_grasp(wrist_z: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The FR3 configuration putting the palm level at ``(0, 0, wrist_z)``, and the joint change
+    per metre of lift there (the Jacobian's pseudo-inverse applied to +z, orientation held)."""
+    spec = new_spec(0.002)
+    robots.add_fr3(spec, tool="none", tool_mass=0.05, base_pos=FR3_BASE)
+    m = spec.compile()
+    info = robots.fr3_info(tool="none")
+    q = robots.solve_ik(m, info, (0.0, 0.0, wrist_z + PALM_BELOW_FLANGE), (0.0, 1.0, 0.0, 0.0))
+    d = mujoco.MjData(m)
+    d.qpos[:7] = q
+    mujoco.mj_forward(m, d)
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jp, jr, m.site(info.tcp_site).id)
+    dq = np.linalg.pinv(np.concatenate([jp, jr])[:, :7]) @ np.array([0, 0, 1.0, 0, 0, 0])
+    return tuple(float(x) for x in q), tuple(float(x) for x in dq)
+
+
+def hand_info(mount: str = "wrist", wrist_z: float = 0.2) -> HandInfo:
+    """The :class:`HandInfo` of a hand on ``mount`` (the FR3's grasp configuration is solved once)."""
+    if mount == "wrist":
+        arm, home, lift = ("lift",), (0.0,), (1.0,)
+    elif mount == "fr3":
+        arm = robots.fr3_info(tool="none").joints
+        home, lift = _fr3_grasp(float(wrist_z))
+    else:
+        raise ValueError(f"unknown hand mount {mount!r}; known: {', '.join(MOUNTS)}")
+    joints = arm + HAND_JOINTS
+    acts = (tuple(f"{j}_act" for j in arm) if mount == "wrist" else robots.fr3_info(tool="none").actuators)
+    return HandInfo(mount=mount, joints=joints, actuators=acts + tuple(f"{j}_act" for j in HAND_JOINTS), palm="palm",
+                    n_arm=len(arm), arm_home=home, arm_lift=lift)
 
 
 def new_spec(timestep: float) -> mujoco.MjSpec:

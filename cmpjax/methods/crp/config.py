@@ -91,6 +91,7 @@ class EvalConfig:
 @dataclass(frozen=True)
 class CRPConfig:
     task: Literal["grasp", "bottle"] = "grasp"
+    mount: Literal["wrist", "fr3"] = "wrist"     # the hand on a lifting wrist (fast) or under an FR3's flange
     seed: int = 0
     n_threads: int = 2
     operator: OperatorConfig = field(default_factory=OperatorConfig)

@@ -6,7 +6,7 @@ joints into reported motor currents (``current_model.sensed_current``, CRP eqs. 
 controller for the next position references and steps the physics. The water poured into the
 bottle (``Worlds.pour``) sets the object's mass before each tick.
 
-A controller has ``init(B) -> state`` and ``step(state, t, obs, current) -> (state, ctrl (B, 17))``;
+A controller has ``init(B) -> state`` and ``step(state, t, obs, current) -> (state, ctrl (B, n))``;
 the teleoperator (``crp.teleop``) and the policies (``crp.methods``) are such controllers. A
 command that is not finite is replaced by the last finite one (the hand holds where it was told
 to be) and the world is marked ``bad_command``; the rest of the batch goes on.
@@ -23,8 +23,6 @@ from cmpjax.methods.crp import current_model as cm
 from cmpjax.sim import hand_sim
 from cmpjax.sim.tasks import hand_grasp as hg
 from cmpjax.sim.tasks.hand_objects import get_object
-
-N_HAND = 16
 
 
 @dataclasses.dataclass
@@ -78,10 +76,10 @@ def sample_worlds(scene: hg.HandScene, condition: str, objects, rng: np.random.G
 class Log:
     """Per tick ``(B, T, ...)`` numpy arrays of one batch of episodes (``t (T,)``)."""
     t: np.ndarray
-    q: np.ndarray           # (B, T, 17) joint positions
-    tau: np.ndarray         # (B, T, 17) actuator torques
+    q: np.ndarray           # (B, T, n) joint positions (arm, then hand)
+    tau: np.ndarray         # (B, T, n) actuator torques
     current: np.ndarray     # (B, T, 16) reported hand motor currents
-    ctrl: np.ndarray        # (B, T, 17) position references sent after observing tick t
+    ctrl: np.ndarray        # (B, T, n) position references sent after observing tick t
     pad_force: np.ndarray   # (B, T, 2)
     obj_z: np.ndarray       # (B, T) object height [m]
     palm_z: np.ndarray      # (B, T)
@@ -97,7 +95,7 @@ class Log:
 def run(scene: hg.HandScene, worlds: Worlds, controller, key: jax.Array, *, current_params: cm.CurrentModelParams,
         sensor_params: cm.SensorParams, nthread: int | None = None, progress=None) -> Log:
     """Run one batch of episodes for ``scene.n_ticks`` ticks (module docstring)."""
-    models = [hg.build_model(o) for o in worlds.objects]
+    models = [hg.build_model(o, scene.mount) for o in worlds.objects]
     qpos0 = np.stack([scene.initial_qpos(m, worlds.condition) for m in models])
     batch = hand_sim.HandBatch(models, qpos0, scene.info.n, scene.physics_substeps, nthread=nthread)
     B, T, dt = worlds.B, scene.n_ticks, scene.control_dt
@@ -112,7 +110,7 @@ def run(scene: hg.HandScene, worlds: Worlds, controller, key: jax.Array, *, curr
             t = i * dt
             mass = worlds.mass(t)
             batch.set_object_mass(mass)
-            h = slice(1, 1 + N_HAND)
+            h = scene.info.hand
             cur = np.asarray(sense(jax.random.fold_in(key, i), jnp.asarray(obs.tau[:, h]), jnp.asarray(obs.q[:, h]),
                                    jnp.asarray(obs.qd[:, h])))
             state, ctrl = controller.step(state, t, obs, cur)

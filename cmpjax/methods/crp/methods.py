@@ -50,7 +50,7 @@ def demo_observations(task: str, with_current: bool, demos: dict) -> np.ndarray:
 
 def act_config(cfg, obs_dim: int, with_current: bool) -> act.ACTConfig:
     m = cfg.model
-    return act.ACTConfig(obs_dim=obs_dim, act_dim=1 + N_HAND, current_dim=N_HAND if with_current else 0, H=m.H, K=m.K,
+    return act.ACTConfig(obs_dim=obs_dim, act_dim=hand.hand_info(cfg.mount).n, current_dim=N_HAND if with_current else 0, H=m.H, K=m.K,
                          feat_dim=m.feat_dim, d_model=m.d_model, n_layers=m.n_layers, n_heads=m.n_heads,
                          dropout=m.dropout, latent_dim=m.latent_dim, enc_layers=m.enc_layers,
                          conv_channels=(m.conv_channels,) * 3, current_hidden=m.current_hidden)
@@ -95,11 +95,13 @@ class PolicyController:
     Args:
       model: a trained ``CRPModel``.  M, alpha: eq. 18.  task: ``grasp`` (teleoperation: needs
         ``intent`` and ``op``, the evaluation glove) or ``bottle``.  with_current: its observation.
+      info: the hand (its arm's lift map, for the glove).
     """
 
-    def __init__(self, model, M: int, alpha: float, task: str, with_current: bool, dt: float, op=None, intent=None):
+    def __init__(self, model, M: int, alpha: float, task: str, with_current: bool, dt: float, info: hand.HandInfo,
+                 op=None, intent=None):
         self.model, self.agg = model, aggregation.make_params(M=M, alpha=alpha)
-        self.task, self.with_current, self.dt, self.op, self.intent = task, with_current, dt, op, intent
+        self.task, self.with_current, self.dt, self.info, self.op, self.intent = task, with_current, dt, info, op, intent
         if task == "grasp" and (op is None or intent is None):
             raise ValueError("a teleoperation policy needs the operator's intent (op and intent)")
 
@@ -109,7 +111,8 @@ class PolicyController:
     def step(self, st: PolicyState, t: float, obs, current):
         v = None
         if self.task == "grasp":
-            v = teleop.glove(self.op, self.intent, t) - teleop.glove(self.op, self.intent, max(t - self.dt, 0.0))
+            g = lambda s: teleop.glove(self.op, self.intent, s, self.info)
+            v = g(t) - g(max(t - self.dt, 0.0))
         f = observation(self.task, self.with_current, obs.q, current, v)
         H = self.model.cfg.H
         window = np.repeat(f[:, None], H, axis=1) if st.window is None else np.concatenate([st.window[:, 1:], f[:, None]], 1)
@@ -120,21 +123,21 @@ class PolicyController:
 class FixedClosure:
     """The fixed-closure grasp: the glove's timing, one closure pose ``q_close (16,)`` for every object."""
 
-    def __init__(self, q_close, op, intent, dt: float):
-        self.q_close, self.op, self.intent, self.dt = np.asarray(q_close, float), op, intent, dt
+    def __init__(self, q_close, op, intent, dt: float, info: hand.HandInfo):
+        self.q_close, self.op, self.intent, self.dt, self.info = np.asarray(q_close, float), op, intent, dt, info
 
     def init(self, B: int):
         return None
 
     def step(self, st, t: float, obs, current):
         c = teleop.closure(self.intent, t + self.dt)
-        return st, np.concatenate([teleop.lift(self.op, self.intent, t + self.dt)[:, None],
+        return st, np.concatenate([self.info.arm_ref(teleop.lift(self.op, self.intent, t + self.dt)),
                                    c[:, None] * self.q_close[None]], axis=1)
 
 
-def fixed_closure_pose(demos: dict, idx) -> np.ndarray:
+def fixed_closure_pose(demos: dict, idx, info: hand.HandInfo) -> np.ndarray:
     """The demonstrations' median final hand command ``(16,)`` (the closure of :class:`FixedClosure`)."""
-    return np.median(demos["ctrl"][np.asarray(idx), -1, 1:], axis=0)
+    return np.median(demos["ctrl"][np.asarray(idx), -1, info.hand], axis=0)
 
 
 def load(path: str, cfg, obs_dim: int, with_current: bool):

@@ -102,7 +102,7 @@ class Context:
         if not isinstance(cfg, CRPConfig):
             raise TypeError(f"Context needs a CRPConfig, got {type(cfg).__name__}")
         self.cfg, self.run_dir, self.log = cfg, run_dir, log
-        self.scene = hg.HandScene(cfg.task)
+        self.scene = hg.HandScene(cfg.task, cfg.mount)
         os.makedirs(self.data(""), exist_ok=True)
 
     def data(self, name: str) -> str:
@@ -139,9 +139,10 @@ def outcomes(cfg: CRPConfig, worlds: episodes.Worlds, lg: episodes.Log, intent=N
     broken = lg.diverged | lg.bad_command
     T = lg.t.size
     if worlds.condition == FREE:
-        fist = teleop.glove(cfg.operator, intent, lg.t[-1])[:, 1:]
-        flex = np.array([j != "abd" for _, j in [s.split("_", 1) for s in hand.HAND_JOINTS]])
-        err = np.abs(lg.q[:, -1, 1:] - fist)[:, flex].max(axis=1)
+        h = hand.hand_info(cfg.mount).hand
+        fist = teleop.glove(cfg.operator, intent, lg.t[-1], hand.hand_info(cfg.mount))[:, h]
+        flex = np.array([not s.endswith("_abd") for s in hand.HAND_JOINTS])
+        err = np.abs(lg.q[:, -1, h] - fist)[:, flex].max(axis=1)
         ok = (err < cfg.eval.fist_tolerance) & ~broken
         reason = np.where(ok, "success", np.where(broken, "diverged", "not_closed"))
         return {"success": ok, "reason": reason, "fist_error": err}
@@ -185,11 +186,11 @@ def stage_demos(ctx: Context) -> dict:
     names, conds, n_total, n_ok = [], [], 0, 0
     for w in demo_worlds(ctx, rng):
         intent = teleop.sample_intent(cfg.operator, rng, w.B)
-        op = teleop.Teleoperator(cfg.operator, intent, w, sc.control_dt, rng)
+        op = teleop.Teleoperator(cfg.operator, intent, w, sc.info, sc.control_dt, rng)
         lg = ctx.run(w, op, f"demos ({w.condition}): ticks", key_stream=1)
         ok = outcomes(cfg, w, lg, intent)["success"]
         n_total, n_ok = n_total + w.B, n_ok + int(ok.sum())
-        glove = np.stack([teleop.glove(cfg.operator, intent, t) for t in lg.t], axis=1)
+        glove = np.stack([teleop.glove(cfg.operator, intent, t, sc.info) for t in lg.t], axis=1)
         for k in keep:
             keep[k].append((glove if k == "glove" else getattr(lg, k))[ok])
         names += [o for o, g in zip(w.objects, ok) if g]
@@ -240,10 +241,11 @@ def stage_eval(ctx: Context, stage: str) -> dict:
     w, intent = eval_worlds(ctx, free=stage.startswith("fist_"))
     if name == "fixed_closure":
         d = ctx.demos()
-        ctl = mt.FixedClosure(mt.fixed_closure_pose(d, ctx.split()["train"]), cfg.operator, intent, sc.control_dt)
+        ctl = mt.FixedClosure(mt.fixed_closure_pose(d, ctx.split()["train"], sc.info), cfg.operator, intent,
+                              sc.control_dt, sc.info)
     else:
         with_current = trainings(cfg)[name][0]
-        ctl = mt.PolicyController(ctx.model(name), M, cfg.eval.alpha, cfg.task, with_current, sc.control_dt,
+        ctl = mt.PolicyController(ctx.model(name), M, cfg.eval.alpha, cfg.task, with_current, sc.control_dt, sc.info,
                                   op=cfg.operator, intent=intent)
     t0 = time.time()
     lg = ctx.run(w, ctl, f"{stage}: ticks", key_stream=3)

@@ -88,7 +88,8 @@ def time_series_figure(run_dir: str, stages: list[str], path: str, title: str) -
         t = d["log_t"]
         axes[0].plot(t, 1e3 * d["log_mass"][0], label=s)
         axes[1].plot(t, np.abs(d["log_current"][0]).sum(axis=-1))
-        axes[2].plot(t, d["log_ctrl"][0, :, 2::4].mean(axis=-1))
+        n_arm = d["log_ctrl"].shape[-1] - 16
+        axes[2].plot(t, d["log_ctrl"][0, :, n_arm + 1::4].mean(axis=-1))
         axes[3].plot(t, d["log_pad_force"][0].max(axis=-1))
     axes[3].plot(t, d["log_crush"][0], "k--", lw=0.8, label="crush force")
     for ax, lab in zip(axes, ("object mass [g]", "sum |I| [A]", "mean MCP command [rad]", "grip (pad) force [N]")):

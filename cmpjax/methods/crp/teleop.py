@@ -70,9 +70,9 @@ def hand_pose(intent: Intent, c: np.ndarray) -> np.ndarray:
     return np.clip(c[:, None] * f, 0.0, 1.0) * hand.Q_FIST[None]
 
 
-def glove(p: OperatorConfig, intent: Intent, t: float) -> np.ndarray:
-    """The intent as joint targets ``(B, 17)`` (lift, then the hand), CRP eq. 1's ``q_cmd``."""
-    return np.concatenate([lift(p, intent, t)[:, None], hand_pose(intent, closure(intent, t))], axis=1)
+def glove(p: OperatorConfig, intent: Intent, t: float, info: hand.HandInfo) -> np.ndarray:
+    """The intent as joint targets ``(B, n)`` (the arm's lift, then the hand), CRP eq. 1's ``q_cmd``."""
+    return np.concatenate([info.arm_ref(lift(p, intent, t)), hand_pose(intent, closure(intent, t))], axis=1)
 
 
 def force_target(p: OperatorConfig, intent: Intent, mass: np.ndarray, friction: np.ndarray,
@@ -95,12 +95,14 @@ class Teleoperator:
     Args:
       p: operator ranges.  intent: the batch's sampled intents.  worlds: the batch's
         ``crp.episodes.Worlds`` (the person knows each object's mass, friction and crush force).
+      info: the hand (where the arm's and the hand's joints lie in a command).
       regulate: False gives the raw glove (no feel).
     """
 
-    def __init__(self, p: OperatorConfig, intent: Intent, worlds, dt: float, rng: np.random.Generator,
-                 regulate: bool = True):
-        self.p, self.intent, self.worlds, self.dt, self.rng, self.regulate = p, intent, worlds, dt, rng, regulate
+    def __init__(self, p: OperatorConfig, intent: Intent, worlds, info: hand.HandInfo, dt: float,
+                 rng: np.random.Generator, regulate: bool = True):
+        self.p, self.intent, self.worlds, self.info = p, intent, worlds, info
+        self.dt, self.rng, self.regulate = dt, rng, regulate
         self.friction = worlds.object_attr("friction")
 
     def init(self, B: int) -> OperatorState:
@@ -119,6 +121,7 @@ class Teleoperator:
             c = np.where(touched, np.clip(st.c + rate * self.dt, 0.0, c_glove), c_glove)
         else:
             c = c_glove
-        cmd = np.concatenate([lift(self.p, self.intent, t + self.dt)[:, None], hand_pose(self.intent, c)], axis=1)
-        cmd[:, 1:] += self.p.tremor * self.rng.standard_normal(cmd[:, 1:].shape) * (c[:, None] > 0)
+        h = hand_pose(self.intent, c)
+        h += self.p.tremor * self.rng.standard_normal(h.shape) * (c[:, None] > 0)
+        cmd = np.concatenate([self.info.arm_ref(lift(self.p, self.intent, t + self.dt)), h], axis=1)
         return OperatorState(c=c, felt=felt, touched=touched), cmd

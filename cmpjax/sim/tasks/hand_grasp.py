@@ -76,14 +76,17 @@ def _add_sensors(spec: mujoco.MjSpec, info: hand.HandInfo) -> None:
 
 
 @functools.lru_cache(maxsize=None)
-def build_model(object_name: str, params: hand.HandParams = hand.HandParams()) -> mujoco.MjModel:
-    """The compiled scene with object ``object_name`` (one model per object, cached)."""
+def build_model(object_name: str, mount: str = "wrist", params: hand.HandParams = hand.HandParams()) -> mujoco.MjModel:
+    """The compiled scene with object ``object_name`` and the hand on ``mount`` (cached)."""
     obj = get_object(object_name)
     spec = hand.new_spec(1.0 / (CONTROL_HZ * SUBSTEPS))
     spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.2, 0.2, 0.02], pos=[0, 0, -0.02],
                             rgba=[0.6, 0.6, 0.6, 1])
     spec.worldbody.add_light(pos=[0, 0, 1.0], dir=[0, 0, -1])
-    info = hand.add_wrist_hand(spec, params, wrist_z=WRIST_Z)
+    if mount not in hand.MOUNTS:
+        raise ValueError(f"unknown hand mount {mount!r}; known: {', '.join(hand.MOUNTS)}")
+    add = hand.add_wrist_hand if mount == "wrist" else hand.add_fr3_hand
+    info = add(spec, params, wrist_z=WRIST_Z)
     _add_object(spec, obj, spec.option.timestep)
     _add_sensors(spec, info)
     return spec.compile()
@@ -106,6 +109,7 @@ class HandScene:
 
     Attributes:
       name: ``"hand_grasp"`` or ``"bottle_hold"``.  kind: ``"grasp"`` or ``"bottle"``.
+      mount: ``"wrist"`` or ``"fr3"`` (``cmpjax.sim.hand``).  info: its ``HandInfo``.
       conditions: the condition names :meth:`objects` and :meth:`initial_qpos` accept.
       control_dt, physics_substeps, max_time_s: timing [s].
     """
@@ -114,14 +118,14 @@ class HandScene:
     control_dt = 1.0 / CONTROL_HZ
     physics_substeps = SUBSTEPS
 
-    def __init__(self, kind: str):
+    def __init__(self, kind: str, mount: str = "wrist"):
         if kind not in ("grasp", "bottle"):
             raise ValueError(f"unknown hand task {kind!r}; known: 'grasp', 'bottle'")
-        self.kind = kind
+        self.kind, self.mount = kind, mount
         self.name = "hand_grasp" if kind == "grasp" else "bottle_hold"
         self.conditions = ("nominal", "free_space") if kind == "grasp" else ("nominal", "rising_load")
         self.max_time_s = 6.0 if kind == "grasp" else 12.0
-        self.info = hand.hand_info("wrist")
+        self.info = hand.hand_info(mount, WRIST_Z)
 
     @property
     def object_names(self) -> tuple[str, ...]:
@@ -132,9 +136,12 @@ class HandScene:
             raise ValueError(f"{self.name} has no condition {condition!r}; conditions: {', '.join(self.conditions)}")
 
     def initial_qpos(self, model: mujoco.MjModel, condition: str) -> np.ndarray:
-        """The open hand and the object at rest on the table (moved aside in ``free_space``)."""
+        """The open hand with the arm at the grasp, and the object at rest on the table (moved aside
+        in ``free_space``)."""
         self.check_condition(condition)
         q = model.qpos0.copy()
+        for j, v in zip(self.info.joints[:self.info.n_arm], self.info.arm_home):
+            q[model.jnt_qposadr[model.joint(j).id]] = v
         adr = model.jnt_qposadr[model.joint("object_free").id]
         if condition == "free_space":
             q[adr + 1] = FREE_SPACE_Y

@@ -1,0 +1,4 @@
+# The hand under a Franka FR3 flange (the paper's LEAP Hand on a Franka), otherwise the default preset.
+mount: fr3
+eval: {trials: 50}
+task: bottle
