@@ -22,7 +22,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from timing import best_time
+from timing import best_time, peer_threads
 
 from cmpjax.learn import art
 from cmpjax.learn import gmm as gmm_lib
@@ -114,12 +114,19 @@ def bench_gmm(ns, ks, baseline_max):
             row = {"n": n, "k": k, "dim": D, "em_s": t, "em_iters": int(info.n_iter),
                    "em_s_per_iter": t / max(int(info.n_iter), 1), "mean_loglik": float(info.log_likelihood)}
             if n <= baseline_max:
-                sk = GaussianMixture(k, covariance_type="full", tol=1e-3, max_iter=100, reg_covar=1e-6,
-                                     init_params="k-means++", random_state=0)
-                t0 = time.perf_counter()
-                sk.fit(X)
-                ts = time.perf_counter() - t0
-                row.update(sklearn_s=ts, sklearn_iters=int(sk.n_iter_), sklearn_s_per_iter=ts / max(sk.n_iter_, 1),
+                fitted = []
+
+                def sk_fit():
+                    sk = GaussianMixture(k, covariance_type="full", tol=1e-3, max_iter=100, reg_covar=1e-6,
+                                         init_params="k-means++", random_state=0)
+                    fitted.append(sk.fit(X))
+
+                # one thread and scikit-learn's default thread count, keeping the faster (a 2-thread
+                # OpenMP/BLAS pool on a busy 2-core machine can be many times slower than one thread)
+                pt = peer_threads(sk_fit, "blas")
+                ts, sk = pt["s"], fitted[-1]
+                row.update(sklearn_s=ts, sklearn_threads=pt["threads"], sklearn_s_1thread=pt["s_1thread"],
+                           sklearn_s_default=pt["s_default"], sklearn_iters=int(sk.n_iter_), sklearn_s_per_iter=ts / max(sk.n_iter_, 1),
                            sklearn_mean_loglik=float(sk.score(X)), speedup=ts / t,
                            speedup_per_iter=(ts / max(sk.n_iter_, 1)) / (t / max(int(info.n_iter), 1)))
             out.append(row)

@@ -18,7 +18,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from timing import best_time
+from timing import best_time, peer_threads
 
 
 _time = best_time
@@ -80,15 +80,16 @@ def bench_gp(sizes, n_query, n_out, reps):
             rows.append({"n_train": n, "n_query": n_query, "error": "Gram matrix not positive definite",
                          "min_eig_gram": min_eig, "queries_per_s": n_query / t_ours})
             continue
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            m_skl, s_skl = skl.predict(idx[n:], return_std=True)
-        t_skl = (time.perf_counter() - t0) / reps
+        pt = peer_threads(lambda: skl.predict(idx[n:], return_std=True), "blas", reps=reps)
+        t_skl = pt["s"]
+        m_skl, s_skl = skl.predict(idx[n:], return_std=True)
         m, v = predict(post, Xq)
         err = float(np.max(np.abs(np.asarray(m) - m_skl)))
         rows.append({"n_train": n, "n_query": n_query, "n_outputs": n_out,
                      "queries_per_s": n_query / t_ours, "sklearn_queries_per_s": n_query / t_skl,
                      "speedup_vs_sklearn": t_skl / t_ours, "max_abs_mean_diff_vs_sklearn": err,
+                     "sklearn_threads": pt["threads"], "sklearn_s_1thread": pt["s_1thread"],
+                     "sklearn_s_default": pt["s_default"],
                      "min_eig_gram": min_eig})
     return rows
 

@@ -33,3 +33,41 @@ def run_in_fresh_process(args: list, timeout: float, **ident) -> dict:
         row = dict(ident, error=f"timeout {timeout} s")
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
+
+
+def peer_threads(fn, kind: str = "blas", reps: int = 1) -> dict:
+    """Time a peer library's ``fn()`` (best of ``reps`` calls after a warm-up when ``reps > 1``, wall
+    seconds) at one thread and at its default
+    thread count, and keep the faster: on a busy 2-core machine a 2-thread OpenMP/BLAS pool can be
+    10-30x slower than one thread, so a peer is only fairly represented by its better setting.
+
+    ``kind``: ``"blas"`` limits NumPy/SciPy/scikit-learn's BLAS and OpenMP pools with threadpoolctl;
+    ``"torch"`` uses ``torch.set_num_threads`` (restored afterwards). Returns ``s`` (the faster),
+    ``threads`` (which), ``s_1thread``, ``s_default``, ``default_threads``.
+    """
+    def timed():
+        ts = []
+        for _ in range(reps + (reps > 1)):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return float(np.min(ts[1:] if reps > 1 else ts))
+
+    if kind == "torch":
+        import torch
+        n0 = torch.get_num_threads()
+        s_def = timed()
+        torch.set_num_threads(1)
+        try:
+            s_one = timed()
+        finally:
+            torch.set_num_threads(n0)
+    else:
+        from threadpoolctl import threadpool_info, threadpool_limits
+        n0 = max([p.get("num_threads", 1) for p in threadpool_info()] or [1])
+        s_def = timed()
+        with threadpool_limits(limits=1):
+            s_one = timed()
+    best_one = s_one <= s_def
+    return dict(s=min(s_one, s_def), threads=1 if best_one else n0, s_1thread=s_one, s_default=s_def,
+                default_threads=n0)
