@@ -47,7 +47,12 @@ def test_hand_has_16_joints_on_position_pd_and_tracks_a_reference():
     ref[0] = 0.03
     for _ in range(60):                          # 2 s
         obs = b.step(ref[None])
-    np.testing.assert_allclose(obs.q[0], ref, atol=0.03)   # tracks (cable spring and gravity leave a little)
+    # at rest the PD balances the cable spring within the Coulomb friction band (eqs. 21-22, 26):
+    # kp (ref - q) = k_cable q +- c, so q lies in [(kp ref - c), (kp ref + c)] / (kp + k_cable)
+    hp = hand.HandParams()
+    lo, hi = (kp * ref[1:] - hp.c * 1.01) / (kp + hp.k_cable), (kp * ref[1:] + hp.c * 1.01) / (kp + hp.k_cable)
+    assert np.all((obs.q[0, 1:] >= lo - 2e-3) & (obs.q[0, 1:] <= hi + 2e-3)), (obs.q[0, 1:], lo, hi)
+    assert obs.q[0, 0] == pytest.approx(ref[0], abs=1e-3)
     # the actuator torque is the PD law of CRP eq. 26 with MuJoCo's gains
     for i, name in enumerate(hand.HAND_JOINTS):
         a = m.actuator(f"{name}_act").id

@@ -31,12 +31,15 @@ def test_grasp_run_writes_every_stage_and_its_tables(grasp_run):
     cfg = hconfig.load_saved(CRPConfig, grasp_run / "config.yaml")
     plan = pipeline.stage_plan(cfg)
     assert plan == ["demos", "train_crp", "train_crp_position_only", "train_crp_kl0", "eval_crp",
-                    "eval_crp_position_only", "eval_fixed_closure", "fist_crp_kl0", "fist_crp"]
+                    "eval_crp_position_only", "eval_fixed_closure", "eval_crp_kl0", "fist_crp_kl0", "fist_crp"]
     stages = json.loads((grasp_run / "stages.json").read_text())
     assert list(stages) == plan
     m = json.loads((grasp_run / "metrics.json").read_text())
     assert m["demos"]["kept"] >= 18 and m["train"]["crp"]["with_current"] and not m["train"]["crp_position_only"]["with_current"]
+    for r in m["train"].values():       # the held-out error with the posterior's style: the decoder saw it in training
+        assert 0 < r["val_action_mse_posterior"] and np.isfinite(r["val_action_mse"])
     md = (grasp_run / "tables.md").read_text()
+    assert (grasp_run / "time_series.png").is_file() and (grasp_run / "outcomes.png").is_file()
     assert "| grape |" in md and "Table 4" in md and "| 0 |" in md and "[" in md      # intervals
     d = load_npz(grasp_run / "data" / "eval_crp.npz")
     assert d["objects"].size == 10 and len(set(d["objects"])) == 10                  # one grasp per object

@@ -25,9 +25,9 @@ class OperatorConfig:
     force_spread: float = 0.1           # log-normal std of the person's force target
     delay_ticks: tuple[int, int] = (1, 3)
     contact: float = 0.15               # a felt force above this fraction of the target: in contact
-    gain: float = 0.4                   # 1/s closure rate per unit relative force error, in contact
-    max_rate: float = 0.3               # 1/s the fastest regulating closure change
-    safety: float = 1.5                 # hold-force multiple
+    gain: float = 1.0                   # 1/s closure rate per unit relative force error, in contact
+    max_rate: float = 0.5               # 1/s the fastest regulating closure change
+    safety: float = 1.0                 # hold-force multiple (the geometric mean with the crush force is the margin)
     margin_n: float = 0.2               # N added to the hold force
     tremor: float = 0.005               # rad, std of the command's tremor
 

@@ -65,7 +65,8 @@ def samples(task: str, with_current: bool, demos: dict, idx, H: int, K: int) -> 
 
 def train(cfg, demos: dict, split: dict, with_current: bool, kl_max: float, key: jax.Array, log=None):
     """Train one predictor on the training demonstrations; returns ``(model, summary)`` with the
-    per-epoch losses and the action MSE (normalised units) on the held-out 20%."""
+    per-epoch losses and the action MSE (normalised units) on the held-out 20%, with the zero style
+    the policy deploys and with the action encoder's posterior mean (which sees the future chunk)."""
     tr = samples(cfg.task, with_current, demos, split["train"], cfg.model.H, cfg.model.K)
     va = samples(cfg.task, with_current, demos, split["val"], cfg.model.H, cfg.model.K)
     acfg = act_config(cfg, tr["obs"].shape[-1], with_current)
@@ -75,10 +76,11 @@ def train(cfg, demos: dict, split: dict, with_current: bool, kl_max: float, key:
                                  current_weight=t.current_weight if with_current else 0.0)
     data = {k: tr[k] for k in ("obs", "actions", "current")}
     model, history = crp_model.train(acfg, tcfg, data, key, log=log)
-    pred = crp_model.predict_chunk(model, va["obs"])
-    val = float(jnp.mean((model.act_norm.normalize(pred) - model.act_norm.normalize(va["actions"])) ** 2))
+    o, a = model.obs_norm.normalize(va["obs"]), model.act_norm.normalize(va["actions"])
+    mse = lambda actions: float(jnp.mean((act.ACT(acfg).apply({"params": model.params}, o, actions).actions - a) ** 2))
     return model, {"train_samples": int(tr["obs"].shape[0]), "val_samples": int(va["obs"].shape[0]),
-                   "val_action_mse": val, "final": history[-1], "history": history}
+                   "val_action_mse": mse(None), "val_action_mse_posterior": mse(a), "final": history[-1],
+                   "history": history}
 
 
 @dataclasses.dataclass

@@ -10,6 +10,7 @@ stiffness, and closing a fist in free space.
                       for every other KL weight of ``eval.kl_values`` (Table 4)
     eval_<method>     ``eval.trials`` grasps of every object, the evaluation operator's glove closing
                       fully (nobody regularises: the method must); success = lifted, never crushed
+    eval_crp_kl<w>    the same grasps for each other KL weight
     fist_<variant>    free-space fist closing (Table 4) for each KL variant
 
 ``task=bottle`` (``experiments/crp_bottle.py``): grasp the empty bottle, lift it, hold it while
@@ -75,10 +76,10 @@ def eval_cells(cfg: CRPConfig) -> dict[str, tuple[str, int]]:
         for M in Ms:
             cells[f"eval_{m}_M{M}" if (m == "crp" and cfg.task == "bottle") else f"eval_{m}"] = (m, M)
     for name in kl_variants(cfg):
+        if name != "crp" or "crp" not in cfg.eval.methods:
+            cells[f"eval_{name}"] = (name, cfg.eval.M_default)
         if cfg.task == "grasp":
             cells[f"fist_{name}"] = (name, cfg.eval.M_default)
-        elif name != "crp" or "crp" not in cfg.eval.methods:
-            cells[f"eval_{name}"] = (name, cfg.eval.M_default)
     return cells
 
 

@@ -28,6 +28,7 @@ SUBSTEPS = 16
 WRIST_Z = 0.14             # palm height above the table top [m]: the open fingertips clear it by 6 mm
 FREE_SPACE_Y = 0.4         # free-space worlds put the object this far to the side [m]
 PAD_STABILITY = 1.5       # pad inertia >= this * k dt^2: its spring stays stable at 480 Hz (omega dt < 0.82)
+CORE_CONTYPE = 4          # the core collides with the table (conaffinity 1) but not the hand (contype 2)
 PAD_HALF_X = 0.04          # pads span the three fingers (x = -0.03 .. 0.03)
 
 SENSORS = ("q", "qd", "tau", "obj_pos", "palm_pos", "pad")
@@ -36,6 +37,8 @@ joints, command order), object and palm positions, the two pads' inward deflecti
 
 
 def _add_object(spec: mujoco.MjSpec, obj: ObjectSpec, dt: float) -> None:
+    """The object: a core on a free joint and two spring-loaded pads over its whole grasped sides,
+    the only parts the hand touches (so every grip force is a pad force, and counts for crushing)."""
     hw, hh = obj.half_width, obj.half_height
     armature = max(0.0, PAD_STABILITY * obj.stiffness * dt * dt - PAD_MASS)   # only stiff pads need it
     body = spec.worldbody.add_body(name="object", pos=[0.0, 0.0, hh])
@@ -49,7 +52,8 @@ def _add_object(spec: mujoco.MjSpec, obj: ObjectSpec, dt: float) -> None:
     core = body.add_geom(name="object_core", type=gtype, size=size, mass=obj.mass - 2 * PAD_MASS,
                          rgba=[0.8, 0.5, 0.2, 1])
     core.friction = [obj.friction, 0.005, 0.0001]
-    pad_h = min(hh, 0.03)
+    core.contype, core.conaffinity = CORE_CONTYPE, 1       # rests on the table; the hand only meets the pads
+    pad_h = hh
     for name, side in (("pad_pos", 1.0), ("pad_neg", -1.0)):
         pad = body.add_body(name=name, pos=[0.0, side * (hw + PAD_THICK), 0.0])
         j = pad.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, -side, 0.0])

@@ -61,7 +61,7 @@ GRASP_OBJECTS = (
 )
 """The ten grasping objects of CRP Table 1, in the paper's order."""
 
-BOTTLE = ObjectSpec("bottle", "cylinder", 0.025, 0.055, 0.030, 500.0, 2.5, friction=0.5, crush_full=6.0)
+BOTTLE = ObjectSpec("bottle", "cylinder", 0.025, 0.055, 0.030, 800.0, 2.5, friction=0.5, crush_full=6.0)
 """The empty bottle of the dynamic-holding task; 250 g of water are poured into it. Empty, its thin
 wall buckles at 2.5 N; full, it takes 6 N. Holding the full bottle (0.28 kg, friction 0.5) needs
 2.75 N per side, more than crushes it empty: no single grip does both, the grip has to follow the
