@@ -30,7 +30,7 @@ def make_backend(kind: str, task, condition: str = "nominal", **kwargs):
 
     Args:
       kind: ``"mujoco"``, ``"mjx"`` or ``"auto"``.
-      kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``; mjx: ``max_qvel``, ``device``,
+      kwargs: backend options (mujoco: ``n_threads``, ``max_qvel``, ``parallel`` = "thread" | "process" | "rollout"; mjx: ``max_qvel``, ``device``,
         ``compiler_options``, ``level_barriers``, ``mesh`` to shard the world batch over devices, see
         ``cmpjax.sim.sharding``).
     """

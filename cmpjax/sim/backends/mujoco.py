@@ -14,6 +14,14 @@ Parallelism (``parallel=``):
       in a memory-mapped buffer shared with this process (no copies; one pipe message per worker
       per tick). Scales with cores; the workers start without JAX. Only the worlds of the latest
       ``reset`` can be stepped.
+  ``"rollout"``: ``mujoco.rollout`` on a persistent pool of ``n_threads`` C threads (GIL released)
+      steps every live world's ``substeps`` of the tick in one call (one MjModel per world when
+      per-world model fields differ), then this thread runs ``mj_forward`` at each world's new
+      state and copies its raw observation out (``mujoco_worlds.observe_worlds``). Not bit-for-bit
+      the other modes: ``mujoco.rollout`` returns no end-of-tick warm start, so each world's
+      solver is warm-started with the solved ``qacc`` of the observation pass instead (results
+      agree to solver tolerance). A world that MuJoCo reset mid-tick (its time did not advance)
+      is flagged as in the other modes. Needs a scene without actuator history or plugin state.
 
 Health: a world whose step made MuJoCo reset it (bad qpos/qvel/qacc: non-finite or > 1e10),
 whose velocity exceeds ``max_qvel`` or whose command is non-finite is marked failed with a reason
@@ -42,14 +50,17 @@ import weakref
 import jax
 import jax.numpy as jnp
 import mujoco
+import mujoco.rollout
 import numpy as np
 
 import cmpjax
 from cmpjax.sim.backends import mujoco_worlds as mw
 from cmpjax.sim.backends.common import Scene, build_obs
-from cmpjax.sim.types import REASON_NAN, PhysicsParams, SimObs, WorldStatus
+from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, PhysicsParams, SimObs, WorldStatus
 
-PARALLEL = ("thread", "process")
+PARALLEL = ("thread", "process", "rollout")
+_ROLLOUT_CONTROL = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_QFRC_APPLIED
+_FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
 _WORKER_ENTRY = ("import sys; from cmpjax.sim.backends.mujoco_worlds import worker_main; "
                  "worker_main(int(sys.argv[1]))")
 
@@ -63,6 +74,7 @@ class CPUWorlds:
     raw: dict            # raw observation buffers: views into ``views["flat"]``
     layout: tuple        # ((name, column offset, shape), ...) of the raw buffers in ``flat``
     generation: int      # which reset of its backend made it
+    models: list | None = None   # parallel="rollout": one MjModel per world (None: the backend's own)
 
     @property
     def flat(self) -> np.ndarray:
@@ -91,7 +103,7 @@ class MujocoBackend:
       scene: backends.common.Scene.
       n_threads: workers, threads or processes (default: ``$CMPJAX_MUJOCO_THREADS``, else the CPU count).
       max_qvel: divergence bound on ``|qvel|`` [m/s, rad/s].
-      parallel: ``"thread"`` (default) or ``"process"``.
+      parallel: ``"thread"`` (default), ``"process"`` or ``"rollout"``.
     """
 
     name = "mujoco"
@@ -108,7 +120,7 @@ class MujocoBackend:
         self.substeps = scene.substeps
         self.max_qvel = float(max_qvel)
         self.n_threads = max(1, int(n_threads or os.environ.get(THREADS_ENV) or os.cpu_count() or 1))
-        self.parallel = parallel if self.n_threads > 1 else "thread"
+        self.parallel = parallel if (self.n_threads > 1 or parallel == "rollout") else "thread"
         idx = self.index
         self._loop = mw.LoopIndex(tcp_sites=tuple(int(i) for i in idx.tcp_sites), body_ids=idx.body_ids, body_root=idx.body_root,
                                   pair_weight=idx.pair_weight,
@@ -117,8 +129,16 @@ class MujocoBackend:
         self._layout, self._width = mw.raw_layout(mw.raw_shapes(self.model, len(idx.body_ids), idx.npair, idx.n_arms))
         self._touched: tuple = ()      # model fields overridden at the last reset (restored next)
         self._generation = 0
-        self._pool = self._md = self._procs = None
-        if self.parallel == "process":
+        self._pool = self._md = self._procs = self._roll = None
+        if self.parallel == "rollout":
+            m = self.model
+            if mujoco.mj_stateSize(m, _FULLPHYSICS) != 1 + m.nq + m.nv + m.na:
+                raise ValueError("parallel='rollout' needs a scene without actuator history or plugin state")
+            self._rmodel = copy.deepcopy(m)     # uniform overrides go here; per-world copies of it
+            self._rdatas = [mujoco.MjData(m) for _ in range(self.n_threads)]
+            self._rdata = mujoco.MjData(m)      # the observation pass
+            self._roll = mujoco.rollout.Rollout(nthread=self.n_threads if self.n_threads > 1 else 0)
+        elif self.parallel == "process":
             self._procs = _WorkerProcesses(self.model, self._loop, self.n_threads)
         else:
             models = [copy.deepcopy(self.model) for _ in range(self.n_threads)]
@@ -153,8 +173,17 @@ class MujocoBackend:
         layout = self._layout
         spec = mw.buffer_spec(m, self._width, varying)
         self._generation += 1
+        models = None
         if self._procs is not None:
             views = self._procs.attach(B, spec, layout, restore, uniform)
+        elif self._roll is not None:
+            mw.set_model_fields(self._rmodel, m, restore, uniform)
+            if varying:
+                models = [copy.copy(self._rmodel) for _ in range(B)]
+                for name, val in varying.items():
+                    for i, mm in enumerate(models):
+                        getattr(mm, name)[...] = val[i]
+            views = mw.buffer_views(np.zeros(mw.buffer_bytes(B, spec), np.uint8), B, spec)
         else:
             for mm, _ in self._md:
                 mw.set_model_fields(mm, m, restore, uniform)
@@ -162,7 +191,7 @@ class MujocoBackend:
         for name, val in varying.items():
             views["varying/" + name][...] = val
         worlds = CPUWorlds(views=views, raw=mw.raw_views(views["flat"], layout), layout=layout,
-                           generation=self._generation)
+                           generation=self._generation, models=models)
         worlds.raw["qpos"][...], worlds.raw["qvel"][...] = qpos0, qvel0
         bad = ~(np.all(np.isfinite(qpos0), 1) & np.all(np.isfinite(qvel0), 1))
         worlds.failed[bad] = True
@@ -211,6 +240,9 @@ class MujocoBackend:
         if self._procs is not None:
             self._procs.close()
             self._procs = None
+        if self._roll is not None:
+            self._roll.close()
+            self._roll = None
 
     # -------------------------------------------------------------------------------------------
     def _run(self, worlds: CPUWorlds, nsteps: int):
@@ -219,6 +251,9 @@ class MujocoBackend:
                 raise ValueError("these worlds come from an earlier reset: a parallel='process' mujoco "
                                  "backend steps only the worlds of its latest reset")
             self._procs.step(nsteps)
+            return
+        if self.parallel == "rollout":
+            self._run_rollout(worlds, nsteps)
             return
         bounds = _bounds(worlds.n_worlds, self.n_threads)
         jobs = [(t, lo, hi) for t, (lo, hi) in enumerate(bounds) if hi > lo]
@@ -229,6 +264,46 @@ class MujocoBackend:
                 run(job)
         else:
             list(self._pool.map(run, jobs))
+
+    def _run_rollout(self, worlds: CPUWorlds, nsteps: int):
+        """``parallel="rollout"``: the live worlds' substeps in one ``mujoco.rollout`` call, health
+        checks on the final states (vectorized), then the observation pass on the good ones."""
+        if self._roll is None:
+            raise RuntimeError("this mujoco backend is closed")
+        views, raw = worlds.views, worlds.raw
+        failed, reason = views["failed"], views["reason"]
+        models = worlds.models if worlds.models is not None else self._rmodel
+        live = np.flatnonzero(~failed)
+        if live.size == 0:
+            return
+        m = self.model
+        nq, nv, dt = m.nq, m.nv, m.opt.timestep
+        t0 = raw["time"][live]
+        state0 = np.concatenate([t0[:, None], raw["qpos"][live], raw["qvel"][live], views["act"][live]], axis=1)
+        if nsteps:
+            control = np.concatenate([views["ctrl"][live], views["qfrc"][live]], axis=1)[:, None, :]
+            mlist = [models] * live.size if isinstance(models, mujoco.MjModel) else [models[i] for i in live]
+            state, _ = self._roll.rollout(mlist, self._rdatas, state0, control, control_spec=_ROLLOUT_CONTROL,
+                                          nstep=nsteps, initial_warmstart=views["qacc_warmstart"][live])
+            last = state[:, -1]
+        else:
+            last = state0            # reset: the same checks as ``step_worlds`` at the stored state
+        qpos, qvel = last[:, 1:1 + nq], last[:, 1 + nq:1 + nq + nv]
+        # MuJoCo resets a world whose qpos/qvel/qacc blow up (its time restarts at 0)
+        reset = (np.abs(last[:, 0] - (t0 + nsteps * dt)) > 0.5 * dt) | ~np.all(np.isfinite(qpos), 1)
+        vmax = np.abs(qvel).max(1) if nv else np.zeros(live.size)
+        fast = ~reset & ~(vmax < self.max_qvel)
+        failed[live[reset]], reason[live[reset]] = True, REASON_NAN
+        failed[live[fast]] = True
+        reason[live[fast]] = np.where(np.isfinite(vmax[fast]), REASON_DIVERGED, REASON_NAN)
+        ok = ~(reset | fast)
+        live, last = live[ok], last[ok]
+        if nsteps:
+            raw["time"][live] = last[:, 0]
+            raw["qpos"][live] = last[:, 1:1 + nq]
+            raw["qvel"][live] = last[:, 1 + nq:1 + nq + nv]
+            views["act"][live] = last[:, 1 + nq + nv:]
+        mw.observe_worlds(models, self._rdata, views, raw, live.tolist(), nsteps > 0, self._loop)
 
 
 def _bounds(B: int, n: int) -> list:

@@ -13,8 +13,10 @@ file for the worker processes), cut into typed ``(B, ...)`` views by ``buffer_vi
 
 ``step_worlds`` swaps world i's state into one ``(MjModel, MjData)`` pair, steps it, runs
 ``mj_forward`` at the new state and copies the raw observation out: bit-for-bit what one MjData
-per world gives (the warm start is carried). ``worker_main`` is the loop of one worker process
-(started by ``mujoco._WorkerProcesses``).
+per world gives (the warm start is carried). ``observe_worlds`` is the same ``mj_forward`` +
+copy-out alone, for ``parallel="rollout"`` after ``mujoco.rollout`` stepped the worlds (both share
+``write_obs``). ``worker_main`` is the loop of one worker process (started by
+``mujoco._WorkerProcesses``).
 """
 from __future__ import annotations
 
@@ -123,9 +125,7 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
     s_act, s_warm, ctrl, qfrc = views["act"], views["qacc_warmstart"], views["ctrl"], views["qfrc"]
     failed, reason = views["failed"], views["reason"]
     varying = [(k[len("varying/"):], v) for k, v in views.items() if k.startswith("varying/")]
-    jac, M, frc, tcp_pos, tcp_mat = raw["jac"], raw["M"], raw["frc"], raw["tcp_pos"], raw["tcp_mat"]
-    sites, bids, roots = list(li.tcp_sites), li.body_ids, li.body_root
-    track = len(bids) > 0
+    sites = list(li.tcp_sites)
     npair = li.pair_weight.shape[1]
     dt = m.opt.timestep
     has_act = m.na > 0
@@ -162,20 +162,58 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
         s_warm[i] = d.qacc_warmstart
         if has_act:
             s_act[i] = d.act
-        for a, site in enumerate(sites):   # (list indexing below: one row per arm)
-            mujoco.mj_jacSite(m, d, jac[i, a, :3], jac[i, a, 3:], site)
-        mujoco.mj_fullM(m, d, M[i])
-        frc[i] = (d.qfrc_bias, d.qfrc_gravcomp, d.qfrc_smooth, d.qfrc_constraint, d.qfrc_passive,
-                  d.qfrc_actuator)
-        tcp_pos[i] = d.site_xpos[sites]
-        tcp_mat[i] = d.site_xmat[sites]
-        if track:
-            raw["xpos"][i] = d.xpos[bids]
-            raw["xquat"][i] = d.xquat[bids]
-            raw["cvel"][i] = d.cvel[bids]
-            raw["com_root"][i] = d.subtree_com[roots]
-        if npair:
-            raw["contact_force"][i] = pair_forces(m, d, li)
+        write_obs(m, d, i, raw, li, sites, npair)
+
+
+def write_obs(m: mujoco.MjModel, d: mujoco.MjData, i: int, raw: dict, li: LoopIndex, sites: list,
+              npair: int):
+    """Copy world ``i``'s raw observation (all but time/qpos/qvel) out of ``d`` after ``mj_forward``."""
+    jac = raw["jac"]
+    for a, site in enumerate(sites):   # (list indexing below: one row per arm)
+        mujoco.mj_jacSite(m, d, jac[i, a, :3], jac[i, a, 3:], site)
+    mujoco.mj_fullM(m, d, raw["M"][i])
+    raw["frc"][i] = (d.qfrc_bias, d.qfrc_gravcomp, d.qfrc_smooth, d.qfrc_constraint, d.qfrc_passive,
+                     d.qfrc_actuator)
+    raw["tcp_pos"][i] = d.site_xpos[sites]
+    raw["tcp_mat"][i] = d.site_xmat[sites]
+    if len(li.body_ids):
+        bids = li.body_ids
+        raw["xpos"][i] = d.xpos[bids]
+        raw["xquat"][i] = d.xquat[bids]
+        raw["cvel"][i] = d.cvel[bids]
+        raw["com_root"][i] = d.subtree_com[li.body_root]
+    if npair:
+        raw["contact_force"][i] = pair_forces(m, d, li)
+
+
+def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, with_commands: bool,
+                   li: LoopIndex):
+    """Raw observation of ``worlds`` (indices) at their stored state: ``mj_forward`` + copy-out
+    (``parallel="rollout"``'s pass after ``mujoco.rollout`` stepped them). ``models[i]`` is world
+    i's model (or one model for all, when ``models`` is an MjModel). The stored warm start becomes
+    the solved ``qacc`` at the new state, the next step's exact answer there."""
+    s_time, s_qpos, s_qvel = raw["time"], raw["qpos"], raw["qvel"]
+    s_act, s_warm, ctrl, qfrc = views["act"], views["qacc_warmstart"], views["ctrl"], views["qfrc"]
+    one = models if isinstance(models, mujoco.MjModel) else None
+    sites, npair = list(li.tcp_sites), li.pair_weight.shape[1]
+    has_act = d.act.shape[0] > 0
+    if not with_commands:
+        d.ctrl[:] = 0.0
+        d.qfrc_applied[:] = 0.0
+    for i in worlds:
+        m = one if one is not None else models[i]
+        d.time = s_time[i]
+        d.qpos[:] = s_qpos[i]
+        d.qvel[:] = s_qvel[i]
+        d.qacc_warmstart[:] = s_warm[i]
+        if has_act:
+            d.act[:] = s_act[i]
+        if with_commands:
+            d.ctrl[:] = ctrl[i]
+            d.qfrc_applied[:] = qfrc[i]
+        mujoco.mj_forward(m, d)
+        s_warm[i] = d.qacc
+        write_obs(m, d, i, raw, li, sites, npair)
 
 
 def pair_forces(m: mujoco.MjModel, d: mujoco.MjData, li: LoopIndex):
@@ -185,6 +223,9 @@ def pair_forces(m: mujoco.MjModel, d: mujoco.MjData, li: LoopIndex):
     c = d.contact
     adr = c.efc_address
     keep = (adr >= 0) & (c.exclude == 0)
+    if li.elliptic:   # fast path (one normal row per contact; the same floats as below, fewer numpy calls)
+        geom = c.geom[keep]
+        return d.efc_force[adr[keep]] @ li.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
     if not keep.any():
         return 0.0
     adr, dim, geom = adr[keep], c.dim[keep], c.geom[keep]
