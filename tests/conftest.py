@@ -113,7 +113,7 @@ def tiny_run(tmp_path_factory, experiment, args) -> Path:
 # pytest-xdist workers (--dist loadfile) are not left with one long file at the end.
 _LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_dq_cmp_foam.py", "test_sweep.py",
                      "test_gipd_policy.py", "test_sim_backends.py", "test_tasks_shoe.py", "test_tasks_foam.py",
-                     "test_tank_kmp.py", "test_tank_kmp_ring.py", "test_umpc_art_assembly.py", "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
+                     "test_tank_kmp.py", "test_tank_kmp_ring.py", "test_umpc_art_assembly.py", "test_crp_pipeline.py", "test_crp_hand.py", "test_tasks_boxflip.py", "test_geometry_dual_quaternion.py", "test_crp.py")
 
 
 def pytest_collection_modifyitems(config, items):

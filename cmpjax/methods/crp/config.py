@@ -59,6 +59,8 @@ class TrainConfig:
     anneal_epochs: int = 10
     current_weight: float = 0.1
     val_fraction: float = 0.2           # the paper's 80/20 split, by demonstration
+    small_motion: float = 0.02          # rad, eq. 7's eps_move for the bottle's policy data (0: off);
+                                        # the paper filters policy datasets, not teleoperation ones
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,7 @@ class DemoConfig:
     """Demonstrations (CRP Table 1: 50 per object and 50 free-space motions; 100 bottle holdings)."""
     per_object: int = 6
     free_space: int = 6
-    bottle: int = 24
+    bottle: int = 60
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,8 @@ class CRPConfig:
             raise ConfigError(f"eval.M cannot exceed model.K={self.model.K} (older chunks have no entry for now)")
         if any(k < 0 for k in (*self.eval.kl_values, self.train.kl_max)):
             raise ConfigError("KL weights (eval.kl_values, train.kl_max) must be >= 0")
+        if self.train.small_motion < 0:
+            raise ConfigError(f"train.small_motion must be >= 0 (rad), got {self.train.small_motion}")
         if not 0.0 < self.train.val_fraction < 1.0:
             raise ConfigError(f"train.val_fraction must be in (0, 1), got {self.train.val_fraction}")
         for name, v in (("demos.per_object", self.demos.per_object), ("demos.bottle", self.demos.bottle),

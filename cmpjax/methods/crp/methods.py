@@ -56,10 +56,12 @@ def act_config(cfg, obs_dim: int, with_current: bool) -> act.ACTConfig:
                          conv_channels=(m.conv_channels,) * 3, current_hidden=m.current_hidden)
 
 
-def samples(task: str, with_current: bool, demos: dict, idx, H: int, K: int) -> dict:
-    """Training samples (CRP Sec. A.2: windows, chunks, smoothed current labels) of demos ``idx``."""
+def samples(task: str, with_current: bool, demos: dict, idx, H: int, K: int, eps_move: float = 0.0) -> dict:
+    """Training samples (CRP Sec. A.2: windows, chunks, smoothed current labels) of demos ``idx``;
+    ``eps_move > 0`` keeps only chunks that move more than it (eq. 7)."""
     obs = demo_observations(task, with_current, demos)
-    out = [pp.make_samples(obs[i], demos["ctrl"][i], demos["current"][i], H=H, K=K) for i in idx]
+    out = [pp.make_samples(obs[i], demos["ctrl"][i], demos["current"][i], H=H, K=K, eps_move=eps_move or None)
+           for i in idx]
     return {k: jnp.concatenate([o[k] for o in out]) for k in ("obs", "actions", "current")}
 
 
@@ -67,8 +69,9 @@ def train(cfg, demos: dict, split: dict, with_current: bool, kl_max: float, key:
     """Train one predictor on the training demonstrations; returns ``(model, summary)`` with the
     per-epoch losses and the action MSE (normalised units) on the held-out 20%, with the zero style
     the policy deploys and with the action encoder's posterior mean (which sees the future chunk)."""
-    tr = samples(cfg.task, with_current, demos, split["train"], cfg.model.H, cfg.model.K)
-    va = samples(cfg.task, with_current, demos, split["val"], cfg.model.H, cfg.model.K)
+    eps = cfg.train.small_motion if cfg.task == "bottle" else 0.0       # policy data only (CRP Sec. A.2)
+    tr = samples(cfg.task, with_current, demos, split["train"], cfg.model.H, cfg.model.K, eps)
+    va = samples(cfg.task, with_current, demos, split["val"], cfg.model.H, cfg.model.K, eps)
     acfg = act_config(cfg, tr["obs"].shape[-1], with_current)
     t = cfg.train
     tcfg = crp_model.TrainConfig(learning_rate=t.learning_rate, weight_decay=t.weight_decay, batch_size=t.batch_size,

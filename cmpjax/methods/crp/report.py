@@ -25,6 +25,15 @@ def _display(name: str) -> str:
     return names.get(name, f"CRP, KL {name[len('crp_kl'):]}" if name.startswith("crp_kl") else name)
 
 
+def _short(cell: str) -> str:
+    """A bar's label: ``crp_M3`` -> ``CRP M=3``, ``crp_kl0.0001`` -> ``KL 0.0001``."""
+    if cell.startswith("crp_kl"):
+        return f"KL {cell[len('crp_kl'):]}"
+    if cell.startswith("crp_M"):
+        return f"CRP M={cell[len('crp_M'):]}"
+    return {"crp": "CRP", "crp_position_only": "Pos. only", "fixed_closure": "Fixed"}.get(cell, cell)
+
+
 def _kl_table(cfg, ev: dict, train: dict) -> str:
     """Per KL weight: fist closing and grasping (grasp task; Table 4) or bottle grasping (Table 5),
     and the held-out action error with the deployed zero style and with the posterior's style."""
@@ -140,7 +149,8 @@ def render_report(run_dir: str, cfg, results: dict) -> str:
                 cells.setdefault("evaluation", {})[s[len("eval_"):]] = hresults.summary(
                     np.arange(r["n"]) < r["success"], sum(([k] * v for k, v in r["reasons"].items()), []))
         if cells:
-            hresults.comparison_figure(cells, os.path.join(run_dir, "outcomes.png"), f"CRP, {what}")
+            hresults.comparison_figure(cells, os.path.join(run_dir, "outcomes.png"), f"CRP, {what}",
+                                       names={k: _short(k) for k in cells["evaluation"]})
         if cfg.task == "bottle":
             time_series_figure(run_dir, [s for s in ev if s.startswith("eval_")][:6], os.path.join(run_dir, "time_series.png"),
                                "Bottle holding, first trial of each evaluation: load, current, command, grip")
