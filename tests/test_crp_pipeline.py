@@ -94,6 +94,8 @@ def test_bad_input_gets_a_clear_error(bottle_run):
         hconfig.parse(CRPConfig, presets.path("crp_grasp", "default"), ["eval.methods=[gipd]"])
     with pytest.raises(hconfig.ConfigError, match="eval.trials"):
         hconfig.parse(CRPConfig, presets.path("crp_grasp", "default"), ["eval.trials=0"])
+    with pytest.raises(hconfig.ConfigError, match="spike_prob in"):
+        hconfig.parse(CRPConfig, presets.path("crp_grasp", "default"), ["sensor.spike_prob=2"])
 
 
 @pytest.mark.parametrize("exp", ["crp_grasp", "crp_bottle"])

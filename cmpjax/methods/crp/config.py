@@ -33,6 +33,16 @@ class OperatorConfig:
 
 
 @dataclass(frozen=True)
+class SensorConfig:
+    """What the motor drivers add to the reported currents (``current_model.SensorParams``, CRP eq. 24)
+    and the torque noise of eq. 20."""
+    noise_std: float = 0.003            # Nm
+    quant_step: float = 0.00269         # A (a Dynamixel XC330's resolution)
+    spike_prob: float = 0.002           # per joint and frame
+    spike_amp: float = 0.2              # A
+
+
+@dataclass(frozen=True)
 class ModelConfig:
     """The ACT-style predictor (``learn.act.ACTConfig``); H and K are the paper's 10 frames."""
     H: int = 10
@@ -97,6 +107,7 @@ class CRPConfig:
     seed: int = 0
     n_threads: int = 2
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     demos: DemoConfig = field(default_factory=DemoConfig)
@@ -128,5 +139,8 @@ class CRPConfig:
             raise ConfigError("at least 2 demonstrations per object and bottle are needed for the 80/20 split")
         if self.model.d_model % self.model.n_heads:
             raise ConfigError(f"model.d_model={self.model.d_model} must be divisible by model.n_heads={self.model.n_heads}")
+        s = self.sensor
+        if min(s.noise_std, s.quant_step, s.spike_amp) < 0 or not 0.0 <= s.spike_prob <= 1.0:
+            raise ConfigError(f"sensor: noise_std, quant_step, spike_amp must be >= 0 and spike_prob in [0, 1], got {s}")
         if not self.eval.alpha > 0:
             raise ConfigError(f"eval.alpha must be > 0, got {self.eval.alpha}")

@@ -87,13 +87,13 @@ def stage_plan(cfg: CRPConfig) -> list[str]:
     return ["demos"] + [f"train_{n}" for n in trainings(cfg)] + list(eval_cells(cfg))
 
 
-def current_params(p: hand.HandParams = hand.HandParams(), seed: int = 1234) -> cm.CurrentModelParams:
+def current_params(p: hand.HandParams = hand.HandParams(), seed: int = 1234, noise_std: float = 0.003) -> cm.CurrentModelParams:
     """The hand's motors (eqs. 19-22): torque constant 0.5 Nm/A (a Dynamixel XC330 with its
     gearbox), the joints' friction and cable spring, fixed per-joint offsets (a repeatable
-    calibration error, the same every episode) and torque noise."""
+    calibration error, the same every episode) and torque noise ``noise_std`` [Nm]."""
     I0 = np.random.default_rng(seed).uniform(-0.03, 0.03, len(hand.HAND_JOINTS))
     return cm.CurrentModelParams(k_tau=0.5, I0=I0, eta=1.0, r=1.0, b=p.b, c=p.c, c_s=p.c, v_s=0.05, v_eps=0.01,
-                                 k_cable=p.k_cable, q_cable=0.0, noise_std=0.003)
+                                 k_cable=p.k_cable, q_cable=0.0, noise_std=noise_std)
 
 
 class Context:
@@ -115,7 +115,10 @@ class Context:
     def run(self, worlds, controller, label: str, key_stream: int) -> episodes.Log:
         with hstages.Progress(self.scene.n_ticks, label, self.log) as bar:
             return episodes.run(self.scene, worlds, controller, jax.random.PRNGKey(self.cfg.seed * 1000 + key_stream),
-                                current_params=current_params(), sensor_params=cm.SensorParams(),
+                                current_params=current_params(noise_std=self.cfg.sensor.noise_std),
+                                sensor_params=cm.SensorParams(quant_step=self.cfg.sensor.quant_step,
+                                                              spike_prob=self.cfg.sensor.spike_prob,
+                                                              spike_amp=self.cfg.sensor.spike_amp),
                                 nthread=self.cfg.n_threads, progress=lambda i, n: bar.update(1))
 
     def demos(self) -> dict:
