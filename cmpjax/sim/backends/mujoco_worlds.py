@@ -113,6 +113,16 @@ def set_model_fields(model: mujoco.MjModel, nominal: mujoco.MjModel, restore, un
         getattr(model, name)[...] = val
 
 
+def load_state(d: mujoco.MjData, views: dict, raw: dict, i: int, has_act: bool) -> None:
+    """Swap world ``i``'s state (time, qpos, qvel, warm start, activations) into ``d``."""
+    d.time = raw["time"][i]
+    d.qpos[:] = raw["qpos"][i]
+    d.qvel[:] = raw["qvel"][i]
+    d.qacc_warmstart[:] = views["qacc_warmstart"][i]
+    if has_act:
+        d.act[:] = views["act"][i]
+
+
 def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo: int, hi: int,
                 nsteps: int, li: LoopIndex):
     """Advance live worlds ``lo .. hi-1`` by ``nsteps`` physics steps (0: just compute the
@@ -134,12 +144,7 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
             continue
         for name, val in varying:
             getattr(m, name)[...] = val[i]
-        d.time = s_time[i]
-        d.qpos[:] = s_qpos[i]
-        d.qvel[:] = s_qvel[i]
-        d.qacc_warmstart[:] = s_warm[i]
-        if has_act:
-            d.act[:] = s_act[i]
+        load_state(d, views, raw, i, has_act)
         if nsteps:
             d.ctrl[:] = ctrl[i]
             d.qfrc_applied[:] = qfrc[i]
@@ -192,8 +197,7 @@ def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, wit
     (``parallel="rollout"``'s pass after ``mujoco.rollout`` stepped them). ``models[i]`` is world
     i's model (or one model for all, when ``models`` is an MjModel). The stored warm start becomes
     the solved ``qacc`` at the new state, the next step's exact answer there."""
-    s_time, s_qpos, s_qvel = raw["time"], raw["qpos"], raw["qvel"]
-    s_act, s_warm, ctrl, qfrc = views["act"], views["qacc_warmstart"], views["ctrl"], views["qfrc"]
+    s_warm, ctrl, qfrc = views["qacc_warmstart"], views["ctrl"], views["qfrc"]
     one = models if isinstance(models, mujoco.MjModel) else None
     sites, npair = list(li.tcp_sites), li.pair_weight.shape[1]
     has_act = d.act.shape[0] > 0
@@ -202,12 +206,7 @@ def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, wit
         d.qfrc_applied[:] = 0.0
     for i in worlds:
         m = one if one is not None else models[i]
-        d.time = s_time[i]
-        d.qpos[:] = s_qpos[i]
-        d.qvel[:] = s_qvel[i]
-        d.qacc_warmstart[:] = s_warm[i]
-        if has_act:
-            d.act[:] = s_act[i]
+        load_state(d, views, raw, i, has_act)
         if with_commands:
             d.ctrl[:] = ctrl[i]
             d.qfrc_applied[:] = qfrc[i]
