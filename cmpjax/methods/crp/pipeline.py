@@ -138,8 +138,9 @@ class Context:
 # ---------------------------------------------------------------------------------------- outcomes
 def outcomes(cfg: CRPConfig, worlds: episodes.Worlds, lg: episodes.Log, intent=None) -> dict:
     """Per-trial scores of one batch (numpy ``(B,)`` arrays and reasons)."""
-    lifted_at = lambda i: (lg.obj_z[:, i] - lg.obj_z[:, 0]) > cfg.eval.lifted_m
-    crushed_by = lambda i: (lg.pad_force[:, :i + 1].max(axis=2) > lg.crush[:, :i + 1]).any(axis=1)
+    lifted_at = lambda i: (lg.obj_z[np.arange(worlds.B), i] - lg.obj_z[:, 0]) > cfg.eval.lifted_m
+    over = lg.pad_force.max(axis=2) > lg.crush                                      # (B, T) crushing now
+    crushed = over.any(axis=1)
     broken = lg.diverged | lg.bad_command
     T = lg.t.size
     if worlds.condition == FREE:
@@ -153,16 +154,13 @@ def outcomes(cfg: CRPConfig, worlds: episodes.Worlds, lg: episodes.Log, intent=N
     if cfg.task == "bottle":
         i_pour = np.clip(np.searchsorted(lg.t, worlds.pour_start), 0, T - 1) if np.isfinite(worlds.pour_start).all() \
             else np.full(worlds.B, T - 1)
-        over = lg.pad_force.max(axis=2) > lg.crush                                  # (B, T)
         crushed_early = (over & (np.arange(T)[None] <= i_pour[:, None])).any(axis=1)
-        grasp = (lg.obj_z[np.arange(worlds.B), i_pour] - lg.obj_z[:, 0] > cfg.eval.lifted_m) & ~crushed_early & ~broken
-        crushed = crushed_by(T - 1)
+        grasp = lifted_at(i_pour) & ~crushed_early & ~broken
         hold = grasp & lifted_at(T - 1) & ~crushed
         reason = np.where(hold, "success", np.where(broken, "diverged", np.where(crushed_early, "crushed_grasping",
                           np.where(~grasp, "no_grasp", np.where(crushed, "crushed_holding", "dropped")))))
         return {"grasp": grasp, "hold": hold, "success": hold, "reason": reason,
                 "max_force": lg.pad_force.max(axis=(1, 2)), "end_force": lg.pad_force[:, -1].max(axis=1)}
-    crushed = crushed_by(T - 1)
     lifted = lifted_at(T - 1)
     ok = lifted & ~crushed & ~broken
     reason = np.where(ok, "success", np.where(broken, "diverged", np.where(crushed, "crushed", "dropped")))
