@@ -215,21 +215,42 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
 
 
 _CACHE: dict = {}
+_TICK_CACHE: dict = {}
+
+
+def _cached(cache: dict, key_, task, build):
+    """``cache[key_]`` (built by ``build()`` on a miss); entries hold ``task`` (keyed by its id)."""
+    hit = cache.get(key_)
+    if hit is not None and hit["task"] is task:
+        return hit
+    out = dict(build(), task=task)
+    if len(cache) >= 32:
+        cache.pop(next(iter(cache)))
+    cache[key_] = out
+    return out
 
 
 def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched):
     """Per-world/batch closures for these static inputs, cached (with their jitted forms) so repeated
     rollouts with the same functions do not recompile. Hyperparameters and the parameters of bound
-    (:class:`ParamFn`) functions travel in ``hp``."""
+    (:class:`ParamFn`) functions travel in ``hp``. The control tick does not read the policy: it is
+    cached without it (:func:`_tick_functions`), so rollouts with other policies but the same
+    executor (GIPD's replay and curriculum rollouts) share its one compile."""
     key_ = (id(task), policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched)
-    hit = _CACHE.get(key_)
-    if hit is not None and hit["task"] is task:
-        return hit
+    return _cached(_CACHE, key_, task, lambda: _build_functions(
+        task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched))
+
+
+def _tick_functions(task, executor_fn, executor_bound, controller_fn, B):
+    """``batch_tick`` (one control tick of the batch: sensing, executor, controller, events) and its
+    jitted form, cached by its static inputs."""
+    key_ = (id(task), executor_fn, executor_bound, controller_fn, B)
+    return _cached(_TICK_CACHE, key_, task, lambda: _build_tick(task, executor_fn, executor_bound, controller_fn, B))
+
+
+def _build_tick(task, executor_fn, executor_bound, controller_fn, B):
     njt = len(task.sensors.tracked_joints)
     A = len(task.robot_infos)
-
-    def policy(hp, *args):
-        return policy_fn(hp["policy_params"], *args) if policy_bound else policy_fn(*args)
 
     def executor(hp, *args):
         return executor_fn(hp["executor_params"], *args) if executor_bound else executor_fn(*args)
@@ -262,6 +283,16 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
         return jax.vmap(world_tick, in_axes=(0, 0, 0, None, 0, 0, None))(
             carry, obs, plan, t_plan, _world_keys(hp["key"], 2 * i + 1, B), phys, hp)
 
+    return dict(batch_tick=batch_tick, tick_jit=jax.jit(batch_tick))
+
+
+def _build_functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched):
+    A = len(task.robot_infos)
+    tick = _tick_functions(task, executor_fn, executor_bound, controller_fn, B)
+
+    def policy(hp, *args):
+        return policy_fn(hp["policy_params"], *args) if policy_bound else policy_fn(*args)
+
     def batch_policy(carry, obs, p, hp):
         ps, plan = jax.vmap(lambda *a: policy(hp, *a))(carry.policy_state, obs,
                                                         _world_keys(hp["key"], 2 * p * ticks, B))
@@ -284,13 +315,8 @@ def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, contr
                              policy_state=carry.policy_state, executor_state=carry.executor_state,
                              event_state=carry.event_state)
 
-    out = dict(task=task, batch_tick=batch_tick, batch_policy=batch_policy,
-               init_carry=init_carry, finish=finish, tick_jit=jax.jit(batch_tick), policy_jit=jax.jit(batch_policy),
-               runs={})
-    if len(_CACHE) >= 32:
-        _CACHE.pop(next(iter(_CACHE)))
-    _CACHE[key_] = out
-    return out
+    return dict(batch_tick=tick["batch_tick"], batch_policy=batch_policy, init_carry=init_carry, finish=finish,
+                tick_jit=tick["tick_jit"], policy_jit=jax.jit(batch_policy), runs={})
 
 
 def _stack_logs(logs, failed, reason):

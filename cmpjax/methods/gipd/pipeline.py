@@ -307,15 +307,25 @@ def _save_timing(path, a_model, z_model):
     atomic_savez(path, **flat)
 
 
+def _classifier_shapes(obs_dim: int, h_o: int, hidden: tuple[int, ...]):
+    """The abstract :class:`curriculum.TimingClassifier` of these sizes (``jax.eval_shape``: no
+    training step is compiled to learn the structure of a saved classifier)."""
+    F = h_o * obs_dim
+
+    def like():
+        params = cur.TimingMLP(hidden).init(jax.random.PRNGKey(0), jnp.zeros((1, F), jnp.float32))["params"]
+        return cur.TimingClassifier(params=params, mean=jnp.zeros((F,)), std=jnp.ones((F,)), hidden=hidden)
+
+    return jax.eval_shape(like)
+
+
 def load_timing(path, obs_dim: int, h_o: int):
     """The (A, Z) timing classifiers saved by the curriculum stage."""
     z = load_npz(path)
     out = []
     for name in ("a", "z"):
         hidden = tuple(int(h) for h in z[f"{name}_hidden"])
-        like = cur.fit_classifier(jax.random.PRNGKey(0), np.zeros((2, h_o, obs_dim), np.float32),
-                                  np.array([0, 1], bool), np.ones(2, bool), cur.FitConfig(steps=1, hidden=hidden))[0]
-        treedef = jax.tree_util.tree_structure(like)
+        treedef = jax.tree_util.tree_structure(_classifier_shapes(obs_dim, h_o, hidden))
         out.append(jax.tree_util.tree_unflatten(treedef, [jnp.asarray(z[f"{name}_{i}"]) for i in range(treedef.num_leaves)]))
     return tuple(out)
 
