@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from cmpjax.methods.crp import current_model as cm
@@ -92,6 +91,12 @@ class Log:
         return {prefix + f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
+@jax.jit
+def _sense(current_params, sensor_params, key, i, tau, q, qd):
+    """Tick ``i``'s reported currents; one compile for every run (the parameters are arguments)."""
+    return cm.sensed_current(current_params, sensor_params, tau, q, qd, jax.random.fold_in(key, i))
+
+
 def run(scene: hg.HandScene, worlds: Worlds, controller, key: jax.Array, *, current_params: cm.CurrentModelParams,
         sensor_params: cm.SensorParams, nthread: int | None = None, progress=None) -> Log:
     """Run one batch of episodes for ``scene.n_ticks`` ticks (module docstring)."""
@@ -99,7 +104,6 @@ def run(scene: hg.HandScene, worlds: Worlds, controller, key: jax.Array, *, curr
     qpos0 = np.stack([scene.initial_qpos(m, worlds.condition) for m in models])
     batch = hand_sim.HandBatch(models, qpos0, scene.info.n, scene.physics_substeps, nthread=nthread)
     B, T, dt = worlds.B, scene.n_ticks, scene.control_dt
-    sense = jax.jit(lambda k, tau, q, qd: cm.sensed_current(current_params, sensor_params, tau, q, qd, k))
     rec = {k: [] for k in ("q", "tau", "current", "ctrl", "pad_force", "obj_z", "palm_z", "mass", "crush")}
     state = controller.init(B)
     last = np.tile(np.asarray(scene.info.q_home, float), (B, 1))
@@ -111,8 +115,7 @@ def run(scene: hg.HandScene, worlds: Worlds, controller, key: jax.Array, *, curr
             mass = worlds.mass(t)
             batch.set_object_mass(mass)
             h = scene.info.hand
-            cur = np.asarray(sense(jax.random.fold_in(key, i), jnp.asarray(obs.tau[:, h]), jnp.asarray(obs.q[:, h]),
-                                   jnp.asarray(obs.qd[:, h])))
+            cur = np.asarray(_sense(current_params, sensor_params, key, i, obs.tau[:, h], obs.q[:, h], obs.qd[:, h]))
             state, ctrl = controller.step(state, t, obs, cur)
             ctrl = np.asarray(ctrl, float)
             ok = np.isfinite(ctrl).all(axis=1)
