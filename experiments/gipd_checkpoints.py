@@ -25,7 +25,7 @@ from cmpjax.methods.gipd import pipeline
 from cmpjax.methods.gipd.config import GIPDConfig
 
 # Settings read only at execution time (prefixes): changing them needs no retraining.
-EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.chain_rates", "policy.ddim_steps", "executor.",
+EXECUTION_KEYS = ("policy.clip_stiffness", "policy.anchor", "policy.execute_steps", "policy.ddim_steps", "executor.",
                   "impedance.", "dp.stiffness", "acp.max_pos_step", "acp.max_rot_step")
 
 

@@ -13,6 +13,7 @@ from cmpjax.methods.gipd import policy as gp
 from cmpjax.primitives import gip, prodmp
 
 DT, H, T_EP, H_O = 0.1, 8, 24, 2
+K_REF = 1000.0   # N/m: the stiffness channel's unit (targets are K / K_REF, as in the experiment)
 GCFG = gip.GIPConfig(prodmp.ProDMPConfig(n_basis=6, tau=(H - 1) * DT))
 _targets = jax.jit(lambda p, q, K, n: labels.horizon_targets(p, q, K, n, DT, H, stride=2, config=GCFG))
 
@@ -27,7 +28,7 @@ def _episode(c):
     k_par = 1000.0 - 500.0 * t / t[-1]
     n = np.stack([0.3 * np.sin(t), 0 * t, np.ones_like(t)], -1)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    K = 1000.0 * np.eye(3) + (k_par - 1000.0)[:, None, None] * n[:, :, None] * n[:, None, :]
+    K = (1000.0 * np.eye(3) + (k_par - 1000.0)[:, None, None] * n[:, :, None] * n[:, None, :]) / K_REF
     obs = np.concatenate([np.full((T_EP, 1), c), p], -1).astype(np.float32)
     tg = _targets(*(jnp.asarray(x, jnp.float32) for x in (p, q, K, n)))
     return obs, tg
@@ -70,7 +71,7 @@ def test_dataset_windows_split_and_stats(dataset):
 
 CFG = gp.PolicyConfig(obs_dim=4, h_o=H_O, horizon=H, dt=DT, gip=GCFG,
                       diffusion_steps=20, sample_steps=4, down_dims=(16,), step_embed_dim=16,
-                      obs_embed_dim=32, head_hidden=(64,), kernel_size=3)
+                      obs_embed_dim=32, head_hidden=(64,), kernel_size=3, k_ref=K_REF)
 NS = 12  # worlds per sampling call (one compiled sampler shared by the tests)
 
 
@@ -217,7 +218,7 @@ def test_next_boundary_pose_rates_always_stiffness_and_direction_rates_on_reques
     np.testing.assert_allclose(a.Kdot, (K[1] - K[0]) / dt, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(a.ndot, (n[1] - n[0]) / dt, rtol=1e-3, atol=2e-3)
     with pytest.raises(ValueError, match="chain_rates must be one of"):
-        ex.gipd_policy(None, None, None, None, 50, dt, chain_rates="none")
+        gp.PolicyConfig(obs_dim=4, chain_rates="none")
 
 
 def test_gipd_policy_anchor_and_stiffness_clip(trained):
@@ -233,20 +234,20 @@ def test_gipd_policy_anchor_and_stiffness_clip(trained):
 
     task = Task()
     ticks, dt = 10, 0.01
-    ps = ex.init_boundary_state(H_O, 4, 1000.0 * jnp.eye(3), jnp.array([0.0, 0.0, 1.0]))
+    ps = ex.init_boundary_state(H_O, 4, jnp.eye(3), jnp.array([0.0, 0.0, 1.0]), ticks)
     ps = ps.replace(frame=jnp.asarray(3, jnp.int32),
-                    b=ps.b.replace(p=jnp.array([0.4, 0.0, 0.3]), K=jnp.diag(jnp.array([500.0, 1000.0, 1500.0]))))
+                    b=ps.b.replace(p=jnp.array([0.4, 0.0, 0.3]), K=jnp.diag(jnp.array([0.5, 1.0, 1.5]))))
     tcp = jnp.array([0.4, 0.0, 0.35])
     obs = SimpleNamespace(o=jnp.array([0.5, 0.4, 0.0, 0.35]),
                           robot=SimpleNamespace(tcp_pos=tcp, tcp_quat=jnp.array([1.0, 0.0, 0.0, 0.0])))
     plans = {}
-    for anchor, k_bounds in (("reference", None), ("measured", (800.0, 900.0))):
+    for anchor, k_bounds in (("reference", None), ("measured", None), ("measured", (800.0, 900.0))):
         fn = ex.gipd_policy(task, pol, None, None, ticks, dt, k_bounds=k_bounds, anchor=anchor)
-        plans[anchor] = fn(ps, obs, jax.random.PRNGKey(0))[1]
-    np.testing.assert_allclose(plans["reference"].p[0], ps.b.p, atol=1e-4)
-    np.testing.assert_allclose(plans["measured"].p[0], tcp, atol=1e-4)
-    # the network sees no boundary position, so both plans share the sampled K before the clip
-    raw, clipped = plans["reference"].K, plans["measured"].K
+        plans[anchor, k_bounds] = fn(ps, obs, jax.random.PRNGKey(0))[1]
+    np.testing.assert_allclose(plans["reference", None].p[0], ps.b.p, atol=1e-4)
+    np.testing.assert_allclose(plans["measured", None].p[0], tcp, atol=1e-4)
+    # the same sample with and without the clip
+    raw, clipped = plans["measured", None].K, plans["measured", (800.0, 900.0)].K
     lam = np.linalg.eigvalsh(np.asarray(clipped))
     assert lam.min() >= 800.0 - 1e-2 and lam.max() <= 900.0 + 1e-2
     assert np.linalg.eigvalsh(np.asarray(raw)).max() - np.linalg.eigvalsh(np.asarray(raw)).min() > 100.0

@@ -6,7 +6,8 @@ impedance controller as every method: the impedance target is the virtual target
 ``K = S diag(k, k_high, k_high) S^T``, where ``S``'s first axis points from the reference pose to the
 virtual target (the previous axis when they are closer than 1 mm). ACP's safety filter rejects a
 chunk whose first increment exceeds ``max_pos_step`` m or ``max_rot_step`` rad and keeps the
-previous command until the next query.
+previous command until the next query. A query's first ``execute`` steps are executed (the same
+action horizon as the DP baseline).
 
 Adaptation (like the paper's 7 kHz -> 1 kHz one): the wrench history is the 50 Hz log-rate stream
 of the last ``16`` samples, encoded by short-time Fourier features (Blackman-Harris windows of 8
@@ -36,7 +37,7 @@ from cmpjax.learn import diffusion, nets, spectral
 from cmpjax.learn import train as tr
 from cmpjax.methods.gipd import data as gdata
 from cmpjax.methods.gipd.episodes import LOG_EVERY
-from cmpjax.methods.gipd.execution import push_history
+from cmpjax.methods.gipd.execution import check_execute, push_history
 from cmpjax.sim.rollout import ParamFn
 
 ACT_DIM = 10
@@ -169,55 +170,57 @@ def load(path) -> ACPModel:
 
 @struct.dataclass
 class ACPState:
-    """Executor state: tick counter, obs history, wrench buffer, current segment (start/end of
-    reference position, orientation, virtual target, stiffness), compliance axis."""
+    """Executor state: tick counter, obs history, wrench buffer, the executed part of the current
+    chunk (``execute + 1`` samples of reference position ``p``, orientation ``q``, virtual target
+    ``vt`` and stiffness ``k``) and the segment ``seg`` of it being executed, compliance axis."""
 
     tick: jnp.ndarray
     frame: jnp.ndarray
     hist: jnp.ndarray
     buf: jnp.ndarray
-    p0: jnp.ndarray
-    p1: jnp.ndarray
-    q0: jnp.ndarray
-    q1: jnp.ndarray
-    vt0: jnp.ndarray
-    vt1: jnp.ndarray
-    k0: jnp.ndarray
-    k1: jnp.ndarray
+    p: jnp.ndarray
+    q: jnp.ndarray
+    vt: jnp.ndarray
+    k: jnp.ndarray
+    seg: jnp.ndarray
     axis: jnp.ndarray
     started: jnp.ndarray
     rejected: jnp.ndarray
 
 
-def make_executor(model: ACPModel, c, k_rot: float, task, clip_stiffness: bool = False):
-    """``(init, executor_fn)``: the ACP policy queried every policy step inside the control loop
-    (``c``: the experiment's ``ACPConfig``).
+def make_executor(model: ACPModel, c, k_rot: float, task, clip_stiffness: bool = False, execute: int = 1):
+    """``(init, executor_fn)``: the ACP policy queried every ``execute`` policy steps inside the
+    control loop (``c``: the experiment's ``ACPConfig``); each query's first ``execute`` segments
+    are executed, linearly interpolated, as the DP baseline's.
     ``executor_fn`` is a :class:`ParamFn` bound to ``model``: other checkpoints reuse the compile.
     ``clip_stiffness`` clips the predicted ``k`` into its labels' range ``[k_low, k_high]``."""
+    execute = check_execute(execute, model.horizon)
     obs_dim = int(model.obs_norm.mean.shape[-1])
     k_high = float(c.k_high)
 
     def init():
-        z3, zq = jnp.zeros(3), jnp.array([1.0, 0, 0, 0])
+        n = execute + 1
         return ACPState(tick=jnp.asarray(0, jnp.int32), frame=jnp.asarray(0, jnp.int32),
-                        hist=jnp.zeros((model.h_o, obs_dim)), buf=jnp.zeros((BUF, 6)), p0=z3, p1=z3, q0=zq, q1=zq,
-                        vt0=z3, vt1=z3, k0=jnp.asarray(k_high), k1=jnp.asarray(k_high),
+                        hist=jnp.zeros((model.h_o, obs_dim)), buf=jnp.zeros((BUF, 6)), p=jnp.zeros((n, 3)),
+                        q=jnp.broadcast_to(jnp.array([1.0, 0, 0, 0]), (n, 4)), vt=jnp.zeros((n, 3)),
+                        k=jnp.full((n,), k_high), seg=jnp.asarray(0, jnp.int32),
                         axis=jnp.array([0.0, 0.0, 1.0]), started=jnp.asarray(False), rejected=jnp.asarray(0, jnp.int32))
 
     k_range = (float(c.k_low), k_high) if clip_stiffness else None
-    step = _executor_step(task, float(k_rot), k_high, float(c.max_pos_step), float(c.max_rot_step), k_range)
+    step = _executor_step(task, float(k_rot), k_high, float(c.max_pos_step), float(c.max_rot_step), k_range, execute)
     return init, ParamFn(step, model)
 
 
 @functools.lru_cache(maxsize=64)
-def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range):
+def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range, execute):
     K_rot = k_rot * jnp.eye(3)
 
     def replan(model: ACPModel, s: ACPState, obs, key):
         o = task.observe(obs)
         hist = push_history(s.frame, s.hist, o)
-        pb = jnp.where(s.started, s.p1, obs.robot.tcp_pos)
-        qb = jnp.where(s.started, s.q1, obs.robot.tcp_quat)
+        j = s.frame % execute
+        pb = jnp.where(s.started, s.p[-1], obs.robot.tcp_pos)
+        qb = jnp.where(s.started, s.q[-1], obs.robot.tcp_quat)
         cond = _cond(model, hist, s.buf)
         net = network(model.down_dims)
 
@@ -227,7 +230,7 @@ def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range):
         z = diffusion.sample(x0_fn, diffusion.cosine_schedule(model.diffusion_steps),
                              jax.random.normal(key, (model.horizon, ACT_DIM)),
                              jax.random.fold_in(key, 1), steps=model.sample_steps)
-        a = model.act_norm.denormalize(z)
+        a = model.act_norm.denormalize(z)[:execute + 1]
         p = pb + a[:, :3]
         q = quat.exp_at(qb, a[:, 3:6])
         vt = p + a[:, 6:9]
@@ -237,12 +240,12 @@ def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range):
         dr = quat.distance(q[1], qb)
         ok = (dp <= max_pos_step) & (dr <= max_rot_step) & jnp.all(jnp.isfinite(a))
         ok = ok | ~s.started
-        keep = lambda new, old: jnp.where(ok, new, old)
-        # rejected chunk: hold the previous command (segment collapses onto its end point)
-        return s.replace(frame=s.frame + 1, hist=hist,
-                         p0=keep(p[0], s.p1), p1=keep(p[1], s.p1), q0=keep(q[0], s.q1), q1=keep(q[1], s.q1),
-                         vt0=keep(vt[0], s.vt1), vt1=keep(vt[1], s.vt1), k0=keep(k[0], s.k1), k1=keep(k[1], s.k1),
-                         started=jnp.asarray(True), rejected=s.rejected + (~ok).astype(jnp.int32))
+        fresh = j == 0
+        # a rejected chunk holds the previous command (every segment collapses onto its end point)
+        keep = lambda new, old: jnp.where(fresh, jnp.where(ok, new, jnp.broadcast_to(old[-1], old.shape)), old)
+        return s.replace(frame=s.frame + 1, hist=hist, p=keep(p, s.p), q=keep(q, s.q), vt=keep(vt, s.vt),
+                         k=keep(k, s.k), seg=j, started=jnp.asarray(True),
+                         rejected=s.rejected + (fresh & ~ok).astype(jnp.int32))
 
     def executor_fn(model: ACPModel, s: ACPState, plan, obs, wrench, t_plan, key):
         del plan
@@ -250,10 +253,9 @@ def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range):
         s = s.replace(buf=jnp.where(s.tick == 0, jnp.broadcast_to(wrench, s.buf.shape), buf))
         s = jax.lax.cond(t_plan == 0.0, lambda st: replan(model, st, obs, key), lambda st: st, s)
         w = jnp.clip(t_plan / task.policy_dt, 0.0, 1.0)
-        p = s.p0 + w * (s.p1 - s.p0)
-        q = quat.slerp(s.q0, s.q1, w)
-        vt = s.vt0 + w * (s.vt1 - s.vt0)
-        k = s.k0 + w * (s.k1 - s.k0)
+        lerp = lambda x: x[s.seg] + w * (x[s.seg + 1] - x[s.seg])
+        p, vt, k = lerp(s.p), lerp(s.vt), lerp(s.k)
+        q = quat.slerp(s.q[s.seg], s.q[s.seg + 1], w)
         d = vt - p
         dn = jnp.linalg.norm(d)
         axis = jnp.where(dn > 1e-3, d / jnp.maximum(dn, 1e-9), s.axis)

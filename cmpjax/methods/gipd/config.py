@@ -31,6 +31,12 @@ class LabelsConfig:
     k_min: float = 300.0          # N/m, along n under full contact
     k_perp: float = 1500.0        # N/m, orthogonal to n
     smooth_frames: int = 10       # moving average of the stiffness labels (50 Hz frames)
+    # Direction of the pre-contact frames (before a demonstration's first valid frame; reconstruction):
+    # "task": the task's nominal direction n0, the mean over all demonstrations of their first stable
+    # contact direction; "demo": each demonstration's own first stable contact direction.
+    pre_contact: Literal["task", "demo"] = "task"
+    settle_frames: Optional[int] = None   # first stable contact starts this many frames after the first valid one (None: half_width)
+    stable_frames: int = 5        # frames averaged (confidence-weighted) for the first stable contact direction
 
 
 @dataclass(frozen=True)
@@ -44,9 +50,19 @@ class PolicyConfig:
     obs_embed: int = 64
     cond_rates: bool = True       # the network sees the boundary's rates (GIPD and DP); False: observation only
     k_ref: float = 1500.0         # N/m, unit of the GIP stiffness channel (saved with the policy)
-    chain_rates: Literal["pose", "all"] = "pose"        # rates the next plan's boundary inherits
+    chain_rates: Literal["pose", "all"] = "pose"        # rates the next plan's boundary inherits (trained with)
     anchor: Literal["reference", "measured"] = "reference"   # where each plan starts
     clip_stiffness: bool = False  # clip commanded stiffness into its labels' range (GIPD) / [k_low, k_high] (ACP)
+    execute_steps: Optional[int] = None   # policy steps of each plan run before the next, every method; None: horizon // 2 (DP: 8 of 16)
+    cond_boundary: bool = True    # GIPD and DP see their plan's boundary against the measured TCP (chain feedback)
+    boundary_noise: tuple[float, ...] = (0.005, 0.05, 0.5, 0.35)   # training-boundary perturbation std: m, rad, log K, rad
+    boundary_noise_prob: float = 0.5   # share of training windows with a perturbed boundary
+    loss_weights: Literal["balanced", "unit"] = "balanced"   # eq. 16: each term over its label scale, or all 1
+
+    @property
+    def executed(self) -> int:
+        """Policy steps each plan runs (``execute_steps``, default half the horizon)."""
+        return self.horizon // 2 if self.execute_steps is None else self.execute_steps
 
 
 @dataclass(frozen=True)
@@ -76,7 +92,17 @@ class TimingConfig:
     stages: int = 3               # replay (M0 labels) + autonomous stages (Nice Try, Successful)
     lead_s: float = 1.5           # admittance-required interval leading to the failure frontier [s]
     margin_frames: int = 1        # ambiguous transition frames excluded
-    completion_frames: int = 3    # final frames of successes labelled complete
+    # Complete frames labelled from the recorded success event on (later ones excluded; 0: all to the
+    # episode end); a success without a recorded event: its last completion_frames frames.
+    completion_frames: int = 10
+    # Admittance labels mark the contact phase (engaged frames in the progress range of the failure
+    # intervals) in failing and succeeding rollouts alike; false: the interval before each failure only.
+    contact_phase: bool = True
+    contact_force: float = 0.5    # N, sensed force above which the tool touches the object (engagement)
+    # Nice Try: a failed rollout whose progress before its failure frontier exceeds the replays' failure
+    # frontier (median progress the failing direct replays reached before failing) by this much.
+    nice_try_margin: float = 0.02
+    z_in_rollouts: bool = True    # the frozen completion model Z also gates (terminates) the curriculum rollouts
 
 
 @dataclass(frozen=True)
@@ -90,6 +116,7 @@ class ACPConfig:
 @dataclass(frozen=True)
 class DPConfig:
     stiffness: float = 1500.0     # N/m, DP's fixed translational stiffness
+    prediction: Literal["epsilon", "sample"] = "epsilon"   # network target (Diffusion Policy: epsilon)
 
 
 @dataclass(frozen=True)
@@ -161,6 +188,14 @@ class GIPDConfig:
                               "validation worlds")
         if not 0.0 <= s.accept <= 1.0:
             raise ConfigError(f"select.accept is a success fraction in [0, 1], got {s.accept}")
+        if not 1 <= self.policy.executed < self.policy.horizon:
+            raise ConfigError(f"policy.execute_steps must be in [1, policy.horizon - 1] = [1, {self.policy.horizon - 1}], "
+                              f"got {self.policy.execute_steps}")
+        if len(self.policy.boundary_noise) != 4 or min(self.policy.boundary_noise) < 0:
+            raise ConfigError(f"policy.boundary_noise must be 4 standard deviations >= 0 (m, rad, log-stiffness, rad), "
+                              f"got {list(self.policy.boundary_noise)}")
+        if not 0.0 <= self.policy.boundary_noise_prob <= 1.0:
+            raise ConfigError(f"policy.boundary_noise_prob is a share in [0, 1], got {self.policy.boundary_noise_prob}")
         if self.policy.ddim_steps > self.policy.diffusion_steps:
             raise ConfigError(f"policy.ddim_steps ({self.policy.ddim_steps}) must be <= policy.diffusion_steps "
                               f"({self.policy.diffusion_steps})")

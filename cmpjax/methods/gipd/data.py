@@ -59,7 +59,9 @@ class GIPDataset:
     ``obs (M, h_o, D)`` history (oldest first), ``boundary`` :class:`~cmpjax.primitives.gip.GIPBoundary`
     ``(M,)``, ``X0 (M, H, 15)`` dense target in the boundary's tangent coordinates (absolute positions),
     ``theta (M, 15, N+1)`` the target's ProDMP fit relative to ``p_b``, ``nu, gamma (M, H)`` eq. 18
-    weights, ``episode (M,)`` int episode id, ``start (M,)`` first frame of the horizon.
+    weights, ``episode (M,)`` int episode id, ``start (M,)`` first frame of the horizon, ``tcp_p (M, 3)``
+    m and ``tcp_q (M, 4)`` the measured TCP pose at the horizon's first frame (the boundary-offset
+    conditioning of :func:`cmpjax.methods.gipd.policy.boundary_features`).
     """
 
     obs: jnp.ndarray
@@ -70,6 +72,8 @@ class GIPDataset:
     gamma: jnp.ndarray
     episode: jnp.ndarray
     start: jnp.ndarray
+    tcp_p: jnp.ndarray
+    tcp_q: jnp.ndarray
 
     @property
     def size(self) -> int:
@@ -88,7 +92,7 @@ def relative_theta(params: gip.GIPParams, b: gip.GIPBoundary) -> jnp.ndarray:
     return theta.at[..., :3, -1].add(-b.p)
 
 
-def make_dataset(obs: Sequence, targets: Sequence, h_o: int) -> GIPDataset:
+def make_dataset(obs: Sequence, targets: Sequence, h_o: int, tcp: Sequence | None = None) -> GIPDataset:
     """Cut the per-episode observation histories for each horizon and stack all episodes.
 
     Args:
@@ -96,9 +100,13 @@ def make_dataset(obs: Sequence, targets: Sequence, h_o: int) -> GIPDataset:
         ``o_0``, as :func:`cmpjax.methods.gipd.curriculum.history_windows`).
       targets: per episode :class:`~cmpjax.methods.gipd.labels.HorizonTargets` of the same frames.
       h_o: observation history length (GIPD eq. 2).
+      tcp: per episode ``(T_e, 7)`` measured TCP pose ``[p (m), q (wxyz)]`` of the executed episode
+        at the same frames; ``None``: the boundary pose (the boundary is the measured state).
     """
     if len(obs) != len(targets) or not obs:
         raise ValueError(f"need one targets entry per episode, got {len(obs)} obs and {len(targets)} targets")
+    if tcp is not None and len(tcp) != len(obs):
+        raise ValueError(f"need one tcp entry per episode, got {len(tcp)} for {len(obs)} episodes")
     parts = []
     for e, (o, tg) in enumerate(zip(obs, targets)):
         o = jnp.asarray(o)
@@ -106,9 +114,17 @@ def make_dataset(obs: Sequence, targets: Sequence, h_o: int) -> GIPDataset:
             raise ValueError(f"obs[{e}] must have shape (T, D), got {o.shape}")
         hist = history_windows(o, h_o)[tg.starts]
         b = tg.boundary.replace(t=jnp.broadcast_to(tg.boundary.t, tg.starts.shape).astype(tg.boundary.p.dtype))
+        if tcp is None:
+            tcp_p, tcp_q = b.p, b.q
+        else:
+            pose = jnp.asarray(tcp[e], b.p.dtype)
+            if pose.ndim != 2 or pose.shape[-1] != 7 or pose.shape[0] != o.shape[0]:
+                raise ValueError(f"tcp[{e}] must have shape ({o.shape[0]}, 7), got {pose.shape}")
+            tcp_p, tcp_q = pose[tg.starts, :3], pose[tg.starts, 3:]
         parts.append(GIPDataset(obs=hist, boundary=b, X0=tg.X0,
                                 theta=relative_theta(tg.params, tg.boundary), nu=tg.nu, gamma=tg.gamma,
-                                episode=jnp.full(tg.starts.shape, e, jnp.int32), start=tg.starts))
+                                episode=jnp.full(tg.starts.shape, e, jnp.int32), start=tg.starts,
+                                tcp_p=tcp_p, tcp_q=tcp_q))
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
 
 

@@ -13,9 +13,11 @@ Everything here plugs into :func:`cmpjax.sim.rollout.rollout`:
 Three policies share that executor: :func:`replay_policy` (direct replay of a demonstration's
 pose, stiffness and direction, optionally gated by a frozen timing model: the curriculum),
 :func:`gipd_policy` (diffusion sample -> GIP -> control-rate decode) and :func:`dp_policy`
-(Diffusion Policy pose chunks, fixed stiffness, never gated). A plan's boundary state is the
-previous plan's nominal at the replanning instant, so consecutive primitives join smoothly (pose
-C1; stiffness and direction C0 by default: see :func:`_next_boundary`).
+(Diffusion Policy pose chunks, fixed stiffness, never gated). Each plan runs for ``execute``
+policy steps (Diffusion Policy's action horizon); the next plan's boundary state is its nominal at
+that instant, so consecutive primitives join smoothly (pose C1; stiffness and direction C0 by
+default: see :func:`_next_boundary`), and the network sees that boundary against the measured TCP
+(:func:`cmpjax.methods.gipd.policy.boundary_features`: the chain's feedback).
 """
 from __future__ import annotations
 
@@ -66,11 +68,16 @@ class Demo:
 class BoundaryState:
     """Policy state of the diffusion policies: ``frame ()`` policy steps so far, ``hist (h_o, D)``
     observation history (oldest first), ``b`` the boundary :class:`~cmpjax.primitives.gip.GIPBoundary`
-    for the next plan (the previous nominal at the replanning instant)."""
+    for the next plan (the current plan's nominal at its end), and the current plan at the control
+    rate for its ``S = execute ticks`` ticks: ``p (S, 3)``, ``q (S, 4)``, ``K (S, 3, 3)`` N/m, ``n (S, 3)``."""
 
     frame: jnp.ndarray
     hist: jnp.ndarray
     b: gip.GIPBoundary
+    p: jnp.ndarray
+    q: jnp.ndarray
+    K: jnp.ndarray
+    n: jnp.ndarray
 
 
 @struct.dataclass
@@ -156,13 +163,33 @@ def initial_boundary(obs, K0, n0) -> gip.GIPBoundary:
     return gip.boundary(obs.robot.tcp_pos, obs.robot.tcp_quat, K0, n0)
 
 
-def init_boundary_state(h_o: int, obs_dim: int, K0, n0) -> BoundaryState:
-    """Initial (unbatched) :class:`BoundaryState`; the boundary is replaced at the first call."""
+def init_boundary_state(h_o: int, obs_dim: int, K0, n0, span: int) -> BoundaryState:
+    """Initial (unbatched) :class:`BoundaryState` with a plan buffer of ``span`` control ticks (the
+    policy's ``execute`` steps times the ticks per step); the boundary and plan are replaced at the
+    first call."""
     b = gip.boundary(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), K0, n0)
-    return BoundaryState(frame=jnp.asarray(0, jnp.int32), hist=jnp.zeros((h_o, obs_dim)), b=b)
+    return BoundaryState(frame=jnp.asarray(0, jnp.int32), hist=jnp.zeros((h_o, obs_dim)), b=b,
+                         p=jnp.zeros((span, 3)), q=jnp.broadcast_to(b.q, (span, 4)),
+                         K=jnp.broadcast_to(b.K, (span, 3, 3)), n=jnp.broadcast_to(b.n, (span, 3)))
 
 
-CHAIN_RATES = ("pose", "all")
+def check_execute(execute: int, horizon: int) -> int:
+    """``execute`` policy steps of a ``horizon``-step plan run before the next plan: ``1 <= execute < horizon``."""
+    execute = int(execute)
+    if not 1 <= execute < int(horizon):
+        raise ValueError(f"execute must be in [1, horizon - 1] = [1, {int(horizon) - 1}] policy steps, got {execute}")
+    return execute
+
+
+def _advance(ps: BoundaryState, hist, new: BoundaryState, execute: int, ticks: int, A, Z, eligible):
+    """The next state and this step's :class:`Nominal`: a new plan (``new``'s boundary and buffers)
+    every ``execute`` policy steps, else the stored one; the nominal is the plan's segment of this
+    step (``ticks`` control ticks). Worlds replan together, so the select costs no divergence."""
+    j = ps.frame % execute
+    keep = jax.tree_util.tree_map(lambda a, b: jnp.where(j == 0, a, b), new, ps)
+    seg = lambda x: jax.lax.dynamic_slice_in_dim(x, j * ticks, ticks, axis=0)
+    plan = Nominal(p=seg(keep.p), q=seg(keep.q), K=seg(keep.K), n=seg(keep.n), A=A, Z=Z, eligible=eligible)
+    return keep.replace(frame=ps.frame + 1, hist=hist), plan
 
 
 def _next_boundary(p, q, K, n, dt, rates: str = "pose") -> gip.GIPBoundary:
@@ -177,43 +204,39 @@ def _next_boundary(p, q, K, n, dt, rates: str = "pose") -> gip.GIPBoundary:
     phase during BoxFlip's approach; on MCB, whose interaction direction really turns with the
     lever, ``"all"`` did better (measurements: docs/results/gipd_boxflip.md).
     """
-    check_chain_rates(rates)
     omega = quat.log_at(q[-2], q[-1]) / dt
     Kdot, ndot = ((K[-1] - K[-2]) / dt, (n[-1] - n[-2]) / dt) if rates == "all" else (None, None)
     return gip.boundary(p[-1], q[-1], K[-1], n[-1], pdot=(p[-1] - p[-2]) / dt, omega=omega, Kdot=Kdot, ndot=ndot)
 
 
-def check_chain_rates(rates: str, name: str = "chain_rates") -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``rates`` is one of :data:`CHAIN_RATES`."""
-    if rates not in CHAIN_RATES:
-        raise ValueError(f"{name} must be one of {CHAIN_RATES}, got {rates!r}")
-
-
 def gipd_policy(task, policy: gpolicy.Policy, a_model, z_model, ticks: int, control_dt: float,
-                steps: int | None = None, chain_rates: str = "pose",
-                k_bounds: tuple[float, float] | None = None, anchor: str = "reference") -> ParamFn:
-    """GIPD policy function: sample a nominal GIP from the observation history (eqs. 1-3, 12-15),
-    refit it exactly (it lies in the decoder's span) and decode it at the control-rate timestamps
-    of the next policy step (``ticks + 1`` samples; the last one is the next boundary).
+                steps: int | None = None, k_bounds: tuple[float, float] | None = None,
+                anchor: str = "reference", execute: int = 1) -> ParamFn:
+    """GIPD policy function: every ``execute`` policy steps, sample a nominal GIP from the observation
+    history and the boundary (eqs. 1-3, 12-15; the network also sees the boundary against the
+    measured TCP: :func:`cmpjax.methods.gipd.policy.boundary_features`), refit it exactly (it lies in
+    the decoder's span) and decode it at the control-rate timestamps of the next ``execute`` policy
+    steps (``execute ticks + 1`` samples; the last one is the next boundary, with the rates of
+    ``policy.config.chain_rates``: :func:`_next_boundary`). The timing models ``A, Z`` run every
+    policy step.
 
     The GIP's stiffness channel is in units of ``policy.config.k_ref`` N/m (the AIRM loss is
-    scale-invariant; the scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``. ``chain_rates``: which
-    rates the next boundary inherits (:func:`_next_boundary`). ``k_bounds = (lo, hi)`` N/m clips
-    the commanded stiffness's eigenvalues into that range (``spd.clip_spd``; axes kept), e.g. the
-    range its labels span; the plan chain (next boundary) keeps the sampled value. ``anchor``:
-    where each new plan starts, ``"reference"`` (the previous plan's end: a continuous command)
-    or ``"measured"`` (the measured TCP pose, with the previous plan's rates, K and n: the training
-    windows start at the demonstrated TCP pose). Returned as a :class:`ParamFn` bound to
-    ``(policy, a_model, z_model)``: other checkpoints reuse the compile."""
-    check_chain_rates(chain_rates)
+    scale-invariant; the scaling keeps the tangent coordinates O(1)); the command is ``k_ref K``.
+    ``k_bounds = (lo, hi)`` N/m clips the commanded stiffness's eigenvalues into that range
+    (``spd.clip_spd``; axes kept), e.g. the range its labels span; the plan chain (next boundary)
+    keeps the sampled value. ``anchor``: where each new plan starts, ``"reference"`` (the previous
+    plan's end: a continuous command) or ``"measured"`` (the measured TCP pose, with the previous
+    plan's rates, K and n). Returned as a :class:`ParamFn` bound to ``(policy, a_model, z_model)``:
+    other checkpoints reuse the compile."""
     check_anchor(anchor)
+    execute = check_execute(execute, policy.config.horizon)
     if k_bounds is not None:
         lo, hi = (float(k) for k in k_bounds)
         if not 0.0 < lo <= hi:
             raise ValueError(f"k_bounds must satisfy 0 < lo <= hi, got {k_bounds!r}")
         k_bounds = (lo, hi)
-    return ParamFn(_gipd_step(task, int(ticks), float(control_dt), float(policy.config.k_ref), steps, chain_rates, k_bounds,
-                              anchor), (policy, a_model, z_model))
+    return ParamFn(_gipd_step(task, int(ticks), float(control_dt), float(policy.config.k_ref), steps,
+                              policy.config.chain_rates, k_bounds, anchor, execute), (policy, a_model, z_model))
 
 
 ANCHORS = ("reference", "measured")
@@ -226,8 +249,9 @@ def check_anchor(anchor: str, name: str = "anchor") -> None:
 
 
 @functools.lru_cache(maxsize=64)
-def _gipd_step(task, ticks, control_dt, k_ref, steps, chain_rates, k_bounds, anchor) -> Callable:
-    fine = jnp.arange(ticks + 1, dtype=jnp.float32) * control_dt
+def _gipd_step(task, ticks, control_dt, k_ref, steps, chain_rates, k_bounds, anchor, execute) -> Callable:
+    span = execute * ticks
+    fine = jnp.arange(span + 1, dtype=jnp.float32) * control_dt
 
     def policy_fn(params, ps: BoundaryState, obs, key):
         policy, a_model, z_model = params
@@ -238,48 +262,52 @@ def _gipd_step(task, ticks, control_dt, k_ref, steps, chain_rates, k_bounds, anc
         b = jax.tree_util.tree_map(lambda x, y: jnp.where(ps.frame == 0, x, y), b0, ps.b)
         if anchor == "measured":
             b = b.replace(p=b0.p, q=b0.q)
-        traj = gpolicy.sample(policy, hist, b, key, steps=steps)
+        traj = gpolicy.sample(policy, hist, b, key, steps=steps, tcp_p=obs.robot.tcp_pos, tcp_q=obs.robot.tcp_quat)
         theta = gip.fit(traj, b, jnp.asarray(cfg.times, jnp.float32), cfg.gip)
         dense = gip.decode(theta, b, fine, cfg.gip)
-        A, Z = _timing(a_model, z_model, hist, o.dtype)
-        K = k_ref * dense.K[:ticks]
+        K = k_ref * dense.K[:span]
         K = K if k_bounds is None else spd.clip_spd(K, *k_bounds)
-        plan = Nominal(p=dense.p[:ticks], q=dense.q[:ticks], K=K, n=dense.n[:ticks], A=A, Z=Z,
-                       eligible=jnp.asarray(True))
         nb = _next_boundary(dense.p[-2:], dense.q[-2:], dense.K[-2:], dense.n[-2:], control_dt, chain_rates)
-        return BoundaryState(frame=ps.frame + 1, hist=hist, b=nb), plan
+        new = ps.replace(b=nb, p=dense.p[:span], q=dense.q[:span], K=K, n=dense.n[:span])
+        A, Z = _timing(a_model, z_model, hist, o.dtype)
+        return _advance(ps, hist, new, execute, ticks, A, Z, jnp.asarray(True))
 
     return policy_fn
 
 
 def dp_policy(task, policy: gpolicy.Policy, ticks: int, control_dt: float, stiffness: float,
-              steps: int | None = None) -> ParamFn:
-    """Diffusion Policy baseline: sample a Cartesian pose chunk (no geometric decoding), execute its
-    first segment linearly interpolated (slerp) at the control rate with a fixed isotropic
-    stiffness and no force coupling (A = 0). A :class:`ParamFn` bound to ``policy``."""
-    return ParamFn(_dp_step(task, int(ticks), float(control_dt), float(stiffness), float(policy.config.k_ref), steps),
-                   policy)
+              steps: int | None = None, execute: int = 1) -> ParamFn:
+    """Diffusion Policy baseline: every ``execute`` policy steps, sample a Cartesian pose chunk (no
+    geometric decoding) and execute its first ``execute`` segments linearly interpolated (slerp) at
+    the control rate (Diffusion Policy's action horizon: 8 of 16), with a fixed isotropic stiffness
+    and no force coupling (A = 0). A :class:`ParamFn` bound to ``policy``."""
+    execute = check_execute(execute, policy.config.horizon)
+    return ParamFn(_dp_step(task, int(ticks), float(control_dt), float(stiffness), float(policy.config.k_ref), steps,
+                            execute), policy)
 
 
 @functools.lru_cache(maxsize=64)
-def _dp_step(task, ticks, control_dt, stiffness, k_ref, steps) -> Callable:
+def _dp_step(task, ticks, control_dt, stiffness, k_ref, steps, execute) -> Callable:
     K = stiffness * jnp.eye(3)
-    w = jnp.arange(ticks + 1, dtype=jnp.float32) / ticks
+    span = execute * ticks
+    tick = jnp.arange(span + 1)
+    i0 = tick // ticks
+    w = (tick % ticks).astype(jnp.float32) / ticks
 
     def policy_fn(policy, ps: BoundaryState, obs, key):
         o = task.observe(obs)
         hist = push_history(ps.frame, ps.hist, o)
         b0 = initial_boundary(obs, K / k_ref, ps.b.n)    # the boundary in the policy's units, like training's
         b = jax.tree_util.tree_map(lambda x, y: jnp.where(ps.frame == 0, x, y), b0, ps.b)
-        traj = gpolicy.sample(policy, hist, b, key, steps=steps)
-        p = traj.p[0] + w[:, None] * (traj.p[1] - traj.p[0])
-        q = quat.slerp(traj.q[0], traj.q[1], w)
-        Ks = jnp.broadcast_to(K, (ticks + 1, 3, 3))
-        n = jnp.broadcast_to(b.n, (ticks + 1, 3))
-        plan = Nominal(p=p[:ticks], q=q[:ticks], K=Ks[:ticks], n=n[:ticks], A=jnp.zeros((), p.dtype),
-                       Z=jnp.zeros((), p.dtype), eligible=jnp.asarray(False))
+        traj = gpolicy.sample(policy, hist, b, key, steps=steps, tcp_p=obs.robot.tcp_pos, tcp_q=obs.robot.tcp_quat)
+        i1 = jnp.minimum(i0 + 1, traj.p.shape[0] - 1)
+        p = traj.p[i0] + w[:, None] * (traj.p[i1] - traj.p[i0])
+        q = quat.slerp(traj.q[i0], traj.q[i1], w)
+        Ks = jnp.broadcast_to(K, (span, 3, 3))
+        n = jnp.broadcast_to(b.n, (span + 1, 3))
         nb = _next_boundary(p[-2:], q[-2:], jnp.broadcast_to(b.K, (2, 3, 3)), n[-2:], control_dt)
-        return BoundaryState(frame=ps.frame + 1, hist=hist, b=nb), plan
+        new = ps.replace(b=nb, p=p[:span], q=q[:span], K=Ks, n=n[:span])
+        zero = jnp.zeros((), p.dtype)
+        return _advance(ps, hist, new, execute, ticks, zero, zero, jnp.asarray(False))
 
     return policy_fn
-

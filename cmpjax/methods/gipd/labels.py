@@ -22,8 +22,14 @@ optional per-frame mask, normalised to sum 1 over in-range frames; ``nu_i`` requ
 an RMS window speed of at least ``v_min`` and, for the contact selection, a tangential mean force of
 at least ``f_min``; ``gamma_i`` is the velocity anisotropy ``(lam1 - lam2) / lam1`` of the window
 (times, for the contact selection, the force-direction coherence ``|f_bar_perp| / mean|f_perp|``).
-Invalid frames take the direction of the nearest valid frame (earlier first), so the direction
-trajectory stays on S2 for the GIP fit while ``nu = 0`` removes them from eq. 18.
+Invalid frames keep a direction on S2 for the GIP fit while ``nu = 0`` removes them from eq. 18:
+frames after the first valid one take the nearest earlier valid frame; *pre-contact* frames (before
+the first valid frame) take the direction of the first stable contact (:func:`pre_contact_direction`)
+or a direction the caller gives (e.g. the task's nominal direction pooled over all demonstrations,
+:func:`nominal_direction`). Why not the first valid frame: its window ``W_i`` still straddles the
+contact onset (mostly approach motion), so its eq. 5 axis is a transient (BoxFlip: ``|n_y|`` up to
+0.76 where the settled contact direction has ``n_y ~ 0``), and those pre-contact directions become
+the chart centres of the early training windows. Valid frames keep eqs. 5-7 unchanged.
 
 Forces are the calibrated base-frame reaction the environment exerts on the tool, in N.
 """
@@ -49,7 +55,9 @@ SELECTIONS = ("contact", "motion")
 class LabelParams:
     """Label hyperparameters. ``half_width`` (frames, static) and ``sigma`` (frames) shape the window;
     ``v_min`` m/s and ``f_min`` N validity thresholds; ``eps`` of eq. 5; eq. 6 ``f_low < f_high`` (N);
-    eq. 7 ``k_max``, ``k_min``, ``k_perp`` (N/m, > 0)."""
+    eq. 7 ``k_max``, ``k_min``, ``k_perp`` (N/m, > 0). Pre-contact direction (static, frames; see
+    :func:`pre_contact_direction`): the first stable contact is averaged over ``n_stable`` frames
+    starting ``settle`` frames after the first valid one (``settle < 0``: ``half_width``)."""
     sigma: jnp.ndarray
     v_min: jnp.ndarray
     f_min: jnp.ndarray
@@ -60,6 +68,12 @@ class LabelParams:
     k_min: jnp.ndarray
     k_perp: jnp.ndarray
     half_width: int = struct.field(pytree_node=False, default=10)
+    settle: int = struct.field(pytree_node=False, default=-1)
+    n_stable: int = struct.field(pytree_node=False, default=5)
+
+    @property
+    def settle_frames(self) -> int:
+        return self.half_width if self.settle < 0 else self.settle
 
 
 _D = LabelsConfig()
@@ -68,7 +82,8 @@ _D = LabelsConfig()
 def make_label_params(half_width: int = _D.half_width, sigma: float = 4.0, v_min: float = 2e-3,
                       f_min: float = 1.0, eps: float = 1e-6, f_low: float = _D.f_low,
                       f_high: float = _D.f_high, k_max: float = _D.k_max, k_min: float = _D.k_min,
-                      k_perp: float = _D.k_perp) -> LabelParams:
+                      k_perp: float = _D.k_perp, settle: int | None = _D.settle_frames,
+                      n_stable: int = _D.stable_frames) -> LabelParams:
     """Validated :class:`LabelParams` (defaults: the GIPD experiment's :class:`LabelsConfig`;
     reconstructions, the paper gives none)."""
     if int(half_width) < 0:
@@ -80,11 +95,15 @@ def make_label_params(half_width: int = _D.half_width, sigma: float = 4.0, v_min
         raise ValueError(f"f_high must be > f_low, got f_low={f_low!r}, f_high={f_high!r}")
     if v_min < 0 or f_min < 0:
         raise ValueError("v_min and f_min must be >= 0")
+    if settle is not None and int(settle) < 0:
+        raise ValueError(f"settle must be >= 0 or None (= half_width), got {settle!r}")
+    positive("n_stable", n_stable)
     fl = jnp.result_type(float)
     a = lambda x: jnp.asarray(x, fl)
     return LabelParams(sigma=a(sigma), v_min=a(v_min), f_min=a(f_min), eps=a(eps), f_low=a(f_low),
                        f_high=a(f_high), k_max=a(k_max), k_min=a(k_min), k_perp=a(k_perp),
-                       half_width=int(half_width))
+                       half_width=int(half_width), settle=-1 if settle is None else int(settle),
+                       n_stable=int(n_stable))
 
 
 @struct.dataclass
@@ -138,17 +157,68 @@ def _safe_norm(x, axis=-1, keepdims=False):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def _fill_invalid(x, valid, fallback):
-    """Replace invalid frames of ``x (..., T, 3)`` by the nearest earlier valid frame, else the first
-    later valid frame; ``fallback (..., 3)`` if no frame is valid."""
+def _fill_invalid(x, valid, fallback, pre=None):
+    """Replace invalid frames of ``x (..., T, 3)`` by the nearest earlier valid frame; frames before
+    the first valid one by ``pre (..., 3)`` (default: the first valid frame); ``fallback (..., 3)``
+    if no frame is valid."""
     T = valid.shape[-1]
     idx = jnp.arange(T)
     prev = jax.lax.cummax(jnp.where(valid, idx, -1), axis=valid.ndim - 1)
     nxt = jnp.flip(jax.lax.cummin(jnp.flip(jnp.where(valid, idx, T), -1), axis=valid.ndim - 1), -1)
     src = jnp.where(prev >= 0, prev, jnp.where(nxt < T, nxt, 0))
     filled = jnp.take_along_axis(x, src[..., None], axis=-2)
+    if pre is not None:
+        filled = jnp.where((prev < 0)[..., None], pre[..., None, :], filled)
     any_valid = jnp.any(valid, axis=-1, keepdims=True)[..., None]
     return jnp.where(valid[..., None], x, jnp.where(any_valid, filled, fallback[..., None, :]))
+
+
+def _unit(x, fallback):
+    nrm = _safe_norm(x, keepdims=True)
+    return jnp.where(nrm > 1e-9, x / jnp.where(nrm > 1e-9, nrm, 1.0), fallback)
+
+
+def pre_contact_direction(n, valid, gamma, params: LabelParams, fallback=None):
+    """Direction of the first *stable* contact, for the pre-contact frames (reconstruction).
+
+    The eq. 5 axis of the first valid frames is a transient: their window ``W_i`` (half-width
+    ``h``) still reaches back into the approach. From ``settle`` frames (default ``h``) after the
+    first valid frame ``i0`` the window lies in contact; the direction is the confidence-weighted
+    mean ``sum gamma_k n_k`` over the valid frames ``k in [i0 + settle, i0 + settle + n_stable)``,
+    normalised (deterministic: no sampling). A valid run shorter than that uses its valid frames up
+    to there, unweighted if all their ``gamma`` are 0.
+
+    Args:
+      n: ``(..., T, 3)`` signed directions (valid frames: eq. 5). valid: ``(..., T)`` bool.
+      gamma: ``(..., T)`` confidences. fallback: ``(..., 3)`` unit direction where nothing is valid
+        (default ``-z``).
+    Returns:
+      ``(..., 3)`` unit direction.
+    """
+    valid = jnp.asarray(valid, bool)
+    T = valid.shape[-1]
+    t = jnp.arange(T)
+    i0 = jnp.argmax(valid, axis=-1)[..., None]
+    lo, hi = i0 + params.settle_frames, i0 + params.settle_frames + params.n_stable
+    g = jnp.where(valid, jnp.asarray(gamma, n.dtype), 0.0)
+    w = jnp.where((t >= lo) & (t < hi), g, 0.0)
+    early = jnp.where(valid & (t >= i0) & (t < hi), 1.0, 0.0).astype(n.dtype)
+    w = jnp.where(jnp.sum(w, -1, keepdims=True) > 0, w,
+                  jnp.where(jnp.sum(early * g, -1, keepdims=True) > 0, early * g, early))
+    d = jnp.sum(jnp.where(w[..., None] > 0, w[..., None] * n, 0.0), axis=-2)
+    if fallback is None:
+        fallback = jnp.broadcast_to(jnp.array([0.0, 0.0, -1.0], n.dtype), d.shape)
+    return _unit(d, fallback)
+
+
+def nominal_direction(directions, weights=None):
+    """Task-level nominal interaction direction ``n0``: the normalised (weighted) mean of the
+    per-demonstration directions ``(M, 3)`` (e.g. :func:`pre_contact_direction` of every
+    demonstration of one task). Returns ``(3,)``."""
+    d = jnp.asarray(directions)
+    w = jnp.ones(d.shape[:-1], d.dtype) if weights is None else jnp.asarray(weights, d.dtype)
+    m = jnp.sum(w[..., None] * d, axis=tuple(range(d.ndim - 1)))
+    return _unit(m, jnp.array([0.0, 0.0, -1.0], d.dtype))
 
 
 def sign_toward(axis, ref):
@@ -237,7 +307,7 @@ def stiffness(f_norm, n, params: LabelParams):
 
 
 def interaction_labels(v, f, params: LabelParams, selection: str, progress_ref=None,
-                       mask=None) -> Labels:
+                       mask=None, pre_contact=None) -> Labels:
     """All demonstration labels of GIPD Sec. III-A for one (or a batch of) demonstration(s).
 
     Args:
@@ -248,6 +318,9 @@ def interaction_labels(v, f, params: LabelParams, selection: str, progress_ref=N
       progress_ref: direction of progress for signing ``m``, ``(..., 3)`` or ``(..., T, 3)``;
         default: the net displacement ``sum_k v_k`` of the demonstration (initial -> final state).
       mask: optional ``(..., T)`` frame weights (0 drops a frame from every window).
+      pre_contact: direction ``(3,)`` or ``(..., 3)`` for the frames before the first valid one;
+        default (None): each demonstration's first stable contact (:func:`pre_contact_direction`).
+        Later invalid frames take the nearest earlier valid frame.
     Returns:
       :class:`Labels`.
     """
@@ -285,7 +358,12 @@ def interaction_labels(v, f, params: LabelParams, selection: str, progress_ref=N
         fallback = jnp.broadcast_to(
             jnp.where(ref_n > 0, progress_ref / jnp.where(ref_n > 0, ref_n, 1.0),
                       jnp.array([0.0, 0.0, 1.0], v.dtype)), v.shape)[..., 0, :]
-    n = _fill_invalid(n_raw, valid, fallback)
+    if pre_contact is None:
+        pre = pre_contact_direction(n_raw, valid, jnp.where(valid, gamma, 0.0), params, fallback)
+    else:
+        pre = jnp.broadcast_to(jnp.asarray(pre_contact, v.dtype), fallback.shape)
+        pre = _unit(pre, fallback)
+    n = _fill_invalid(n_raw, valid, fallback, pre)
     nu = valid.astype(v.dtype)
     f_norm = _safe_norm(jnp.where(jnp.isfinite(f), f, 0.0))
     K, alpha = stiffness(f_norm, n, params)

@@ -23,9 +23,9 @@ from cmpjax.primitives.gip import GIPTrajectory
 class LossWeights:
     """``lambda_p, lambda_R, lambda_K, lambda_n`` of eq. 16 and ``eps`` of eq. 18 (pytree: vmappable).
 
-    The paper gives no values; the defaults (1, 1, 1, 1; eps 1e-6) are a reconstruction. Positions
-    are in m and stiffness distances are scale-free, so ``lambda_p`` may need raising for tasks
-    with centimetre motions.
+    The paper gives no values. With all weights 1 (the defaults here) the position term, in m^2,
+    is negligible for centimetre motions (measured: 0.04% of the gradient norm at a trained
+    policy); :func:`balanced_weights` gives every term the same scale.
     """
 
     lambda_p: jnp.ndarray = 1.0
@@ -67,3 +67,31 @@ def geometric_loss(pred: GIPTrajectory, target: GIPTrajectory, nu, gamma,
     per = (weights.lambda_p * t["L_p"] + weights.lambda_R * t["L_R"] + weights.lambda_K * t["L_K"]
            + weights.lambda_n * t["L_n"])
     return jnp.mean(per), {k: jnp.mean(v) for k, v in t.items()}
+
+
+# Floors of the label scales in balanced_weights (m^2, rad^2, AIRM^2, rad): a channel whose labels
+# barely move within a horizon is not amplified past them.
+SCALE_FLOORS = {"L_p": 1e-6, "L_R": 1e-4, "L_K": 1e-3, "L_n": 1e-2}
+
+
+def hold_prediction(target: GIPTrajectory, p_b, q_b, K_b, n_b) -> GIPTrajectory:
+    """The trivial prediction that holds the boundary state ``(..., ·)`` over the target's ``T`` samples."""
+    T = target.p.shape[-2]
+    hold = lambda x, nd: jnp.broadcast_to(jnp.expand_dims(x, -nd - 1), x.shape[:-nd] + (T,) + x.shape[-nd:])
+    return GIPTrajectory(p=hold(p_b, 1), q=hold(q_b, 1), K=hold(K_b, 2), n=hold(n_b, 1))
+
+
+def balanced_weights(target: GIPTrajectory, p_b, q_b, K_b, n_b, nu, gamma, eps=1e-6) -> LossWeights:
+    """Eq. 16's weights by the rule *each term divided by its label scale*: ``lambda_i = 1 / s_i``
+    with ``s_i`` the mean of term ``i`` for the prediction that holds the boundary state
+    (:func:`hold_prediction`), i.e. how far the labels move within a horizon in that term's own
+    units (m^2, rad^2, squared AIRM, rad), floored at :data:`SCALE_FLOORS`. A policy that only holds
+    its boundary then scores 1 in every term, so each channel starts with a comparable share of the
+    gradient whatever its units.
+
+    Args: the targets ``(M, T, ·)`` of a training set, its boundary values ``(M, ·)`` and eq. 18's
+    ``nu, gamma (M, T)``.
+    """
+    t = geometric_terms(hold_prediction(target, p_b, q_b, K_b, n_b), target, nu, gamma, eps)
+    w = {k: 1.0 / jnp.maximum(jnp.mean(v), SCALE_FLOORS[k]) for k, v in t.items()}
+    return LossWeights(lambda_p=w["L_p"], lambda_R=w["L_R"], lambda_K=w["L_K"], lambda_n=w["L_n"], eps=eps)

@@ -27,7 +27,8 @@ MAY_DIFFER = ("eval.methods", "n_threads", "parallel")
 INFO_KEYS = ("task", "backend", "device", "seed", "train_seed")
 
 
-def _load(run_dir: str) -> tuple[dict, dict]:
+def load_run(run_dir: str) -> tuple[GIPDConfig, dict]:
+    """``(config, metrics)`` of a finished GIPD run folder (``FileNotFoundError`` otherwise)."""
     for name in ("config.yaml", "metrics.json"):
         if not os.path.isfile(os.path.join(run_dir, name)):
             raise FileNotFoundError(f"{run_dir}: no {name} (not a finished GIPD run)")
@@ -48,7 +49,7 @@ def merge_runs(run_dirs, out_dir: str) -> str:
         raise ValueError("merge_runs needs at least one run folder")
     if os.path.exists(os.path.join(out_dir, "metrics.json")):
         raise FileExistsError(f"{out_dir} already holds a report; choose another --out")
-    loaded = [_load(d) for d in run_dirs]
+    loaded = [load_run(d) for d in run_dirs]
     cfg0, m0 = loaded[0]
     owner: dict[str, str] = {}
     for d, (cfg, m) in zip(run_dirs, loaded):

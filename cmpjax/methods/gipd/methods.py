@@ -21,6 +21,7 @@ from cmpjax.methods.gipd import execution as ex
 from cmpjax.methods.gipd import labels as glabels
 from cmpjax.methods.gipd import policy as gpolicy
 from cmpjax.methods.gipd.episodes import Episodes
+from cmpjax.methods.gipd.loss import LossWeights, balanced_weights
 from cmpjax.primitives import gip, prodmp
 
 
@@ -79,7 +80,7 @@ def dataset(ctx, kind: str):
     pc = ctx.cfg.policy
     H = pc.horizon
     cfg_gip = gip.GIPConfig(prodmp.ProDMPConfig(n_basis=pc.n_basis, tau=(H - 1) * ctx.task.policy_dt))
-    obs_l, tg_l = [], []
+    obs_l, tg_l, tcp_l = [], [], []
     for src, eps in zip(sources, executed):
         f = lambda x: _pad_end(eps.frames(x)[0], H)
         fs = lambda x: _pad_end(demos.frames(x)[src], H)
@@ -98,8 +99,9 @@ def dataset(ctx, kind: str):
         win = np.asarray(tg.starts)[:, None] + np.arange(H)
         tg = tg.replace(nu=jnp.asarray(nu[:T][win], jnp.float32), gamma=jnp.asarray(gamma[:T][win], jnp.float32))
         obs_l.append(f(eps.obs)[:T])
+        tcp_l.append(np.concatenate([f(eps.tcp_pos), f(eps.tcp_quat)], -1)[:T])
         tg_l.append(tg)
-    return gdata.make_dataset(obs_l, tg_l, pc.obs_history), cfg_gip
+    return gdata.make_dataset(obs_l, tg_l, pc.obs_history, tcp=tcp_l), cfg_gip
 
 
 class DiffusionMethod:
@@ -114,7 +116,18 @@ class DiffusionMethod:
         return gpolicy.PolicyConfig(obs_dim=obs_dim, h_o=p.obs_history, horizon=p.horizon, dt=ctx.task.policy_dt,
                                     gip=cfg_gip, head=self.head, diffusion_steps=p.diffusion_steps,
                                     sample_steps=p.ddim_steps, down_dims=tuple(p.down_dims),
-                                    obs_embed_dim=p.obs_embed, cond_rates=p.cond_rates, k_ref=p.k_ref)
+                                    obs_embed_dim=p.obs_embed, cond_rates=p.cond_rates, k_ref=p.k_ref,
+                                    cond_boundary=p.cond_boundary, boundary_noise=tuple(p.boundary_noise),
+                                    boundary_noise_prob=p.boundary_noise_prob, chain_rates=p.chain_rates,
+                                    prediction="sample" if self.head == "gip" else ctx.cfg.dp.prediction)
+
+    def _loss_weights(self, ctx, train_ds: gdata.GIPDataset) -> LossWeights:
+        """Eq. 16's weights: each term over its label scale on the train split (``policy.loss_weights``)."""
+        if self.head != "gip" or ctx.cfg.policy.loss_weights == "unit":
+            return LossWeights()
+        b = train_ds.boundary
+        target = gip.unvectorize(train_ds.X0, b)
+        return balanced_weights(target, b.p, b.q, b.K, b.n, train_ds.nu, train_ds.gamma)
 
     def train(self, ctx, restart: int = 0) -> dict:
         """Train on the curriculum trajectories; ``restart`` > 0 is a further training with its own
@@ -122,11 +135,13 @@ class DiffusionMethod:
         tag = restart_tag(self.name, restart)
         ds, cfg_gip = dataset(ctx, "gip" if self.head == "gip" else "dp")
         train_ds, val_ds = gdata.split(ds, 0.2, ctx.split_seed)
-        stats = gdata.compute_stats(train_ds)
         pcfg = self._policy_config(ctx, int(ds.obs.shape[-1]), cfg_gip)
+        stats = gpolicy.training_stats(pcfg, train_ds, ctx.key_for("stats-" + tag, train=True))
         pol = gpolicy.init_policy(ctx.key_for("init-" + tag, train=True), pcfg, stats)
-        ctx.log(f"  [train {tag}] {train_ds.size} train / {val_ds.size} val windows")
-        state, hist = tr.train(gpolicy.make_loss(pcfg, stats), pol.variables, train_ds,
+        weights = self._loss_weights(ctx, train_ds)
+        ctx.log(f"  [train {tag}] {train_ds.size} train / {val_ds.size} val windows; loss weights "
+                + ", ".join(f"{k} {float(getattr(weights, k)):.3g}" for k in ("lambda_p", "lambda_R", "lambda_K", "lambda_n")))
+        state, hist = tr.train(gpolicy.make_loss(pcfg, stats, weights), pol.variables, train_ds,
                                train_config(ctx, self.name, restart), val_data=val_ds,
                                ckpt_dir=ctx.path(f"ckpt_{tag}"),
                                metadata={"config": pcfg.to_json(), "stats": gdata.stats_to_json(stats)},
@@ -149,14 +164,15 @@ class DiffusionMethod:
             lab = cfg.labels
             k_bounds = (lab.k_min, max(lab.k_max, lab.k_perp)) if cfg.policy.clip_stiffness else None
             fn = ex.gipd_policy(ctx.task, model, a_model, z_model, ctx.ticks, ctx.task.control_dt,
-                                chain_rates=cfg.policy.chain_rates, k_bounds=k_bounds, anchor=cfg.policy.anchor,
-                                steps=cfg.policy.ddim_steps)
+                                k_bounds=k_bounds, anchor=cfg.policy.anchor, steps=cfg.policy.ddim_steps,
+                                execute=cfg.policy.executed)
             K0 = lab.k_perp / pc.k_ref * jnp.eye(3)
         else:
             fn = ex.dp_policy(ctx.task, model, ctx.ticks, ctx.task.control_dt, cfg.dp.stiffness,
-                              steps=cfg.policy.ddim_steps)
+                              steps=cfg.policy.ddim_steps, execute=cfg.policy.executed)
             K0 = cfg.dp.stiffness / pc.k_ref * jnp.eye(3)
-        ps0 = batched(ex.init_boundary_state(pc.h_o, pc.obs_dim, K0, n0), n_worlds)
+        span = cfg.policy.executed * ctx.ticks
+        ps0 = batched(ex.init_boundary_state(pc.h_o, pc.obs_dim, K0, n0, span), n_worlds)
         return fn, ps0, None, None
 
 
@@ -177,7 +193,8 @@ class ACPMethod:
 
     def policy(self, ctx, model, n_worlds: int):
         init, fn = acp_lib.make_executor(model.replace(sample_steps=ctx.cfg.policy.ddim_steps), ctx.cfg.acp,
-                                         ctx.cfg.impedance.k_rot, ctx.task, ctx.cfg.policy.clip_stiffness)
+                                         ctx.cfg.impedance.k_rot, ctx.task, ctx.cfg.policy.clip_stiffness,
+                                         execute=ctx.cfg.policy.executed)
         return hold, jnp.zeros((n_worlds,)), fn, batched(init(), n_worlds)
 
 

@@ -183,20 +183,44 @@ def stage_demos(ctx: Context) -> dict:
 def _label_params(cfg: GIPDConfig):
     c = cfg.labels
     return glabels.make_label_params(half_width=c.half_width, f_low=c.f_low, f_high=c.f_high,
-                                     k_max=c.k_max, k_min=c.k_min, k_perp=c.k_perp)
+                                     k_max=c.k_max, k_min=c.k_min, k_perp=c.k_perp,
+                                     settle=c.settle_frames, n_stable=c.stable_frames)
+
+
+def _pre_contact_direction(lab, params, how: str):
+    """Direction of the demonstrations' pre-contact frames: ``"demo"`` each one's first stable
+    contact (None: :func:`labels.interaction_labels` computes it), ``"task"`` the task's nominal
+    direction, their mean (:func:`labels.nominal_direction`): every demonstration of one task
+    approaches the same face, so a per-demonstration difference there is label noise."""
+    if how == "demo":
+        return None
+    d = glabels.pre_contact_direction(lab.n, lab.nu > 0, lab.gamma, params)
+    has_valid = jnp.any(lab.nu > 0, axis=-1)
+    return glabels.nominal_direction(d, has_valid.astype(d.dtype))
 
 
 def stage_labels(ctx: Context) -> dict:
-    """GIPD eqs. 5-7 on each demonstration (log rate): signed direction n, nu, gamma, stiffness K."""
+    """GIPD eqs. 5-7 on each demonstration (log rate): signed direction n, nu, gamma, stiffness K.
+    Pre-contact frames (before a demonstration's first valid frame) get the direction of
+    ``labels.pre_contact`` (:func:`_pre_contact_direction`), never the transient of the first
+    valid frame."""
     demos = ctx.demos
-    lab = glabels.interaction_labels(jnp.asarray(demos.tcp_vel[..., :3]), jnp.asarray(demos.wrench[..., :3]),
-                                     _label_params(ctx.cfg), ctx.selection)
+    params = _label_params(ctx.cfg)
+    v, f = jnp.asarray(demos.tcp_vel[..., :3]), jnp.asarray(demos.wrench[..., :3])
+    lab = glabels.interaction_labels(v, f, params, ctx.selection)
+    pre = _pre_contact_direction(lab, params, ctx.cfg.labels.pre_contact)
+    if pre is not None:
+        lab = glabels.interaction_labels(v, f, params, ctx.selection, pre_contact=pre)
     out = {k: np.asarray(getattr(lab, k)) for k in ("n", "nu", "gamma", "K", "m", "s")}
     out["K"] = _smooth(out["K"], ctx.cfg.labels.smooth_frames)
     atomic_savez(ctx.path("labels.npz"), **out)
     valid = out["nu"] > 0
     eig = np.linalg.eigvalsh(out["K"].reshape(-1, 3, 3))
-    return {"valid_fraction": float(valid.mean()), "k_min_eig": float(eig.min()), "k_max_eig": float(eig.max())}
+    before = np.arange(valid.shape[1])[None] < np.argmax(valid, 1)[:, None]
+    n_y = np.abs(out["n"][..., 1])[before]
+    return {"valid_fraction": float(valid.mean()), "k_min_eig": float(eig.min()), "k_max_eig": float(eig.max()),
+            "pre_contact_n": [float(x) for x in out["n"][0, 0]] if before[0, 0] else None,
+            "pre_contact_abs_ny_max": float(n_y.max()) if n_y.size else None}
 
 
 def _smooth(x: np.ndarray, width: int) -> np.ndarray:
@@ -226,7 +250,10 @@ def _demo_control_rate(demos: Episodes, lab, ticks_per_entry: int) -> ex.Demo:
     return ex.Demo(p=jnp.asarray(lerp(demos.tcp_pos)), q=q, K=jnp.asarray(lerp(lab["K"])), n=jnp.asarray(n))
 
 
-def _replay_rollout(ctx: Context, a_model, label: str) -> Episodes:
+def _replay_rollout(ctx: Context, a_model, label: str, z_model=None) -> Episodes:
+    """Replay every demonstration on freshly placed objects; ``a_model`` (and ``z_model``) frozen
+    timing predictors gate the directional correction (and terminate on completion): a curriculum
+    rollout. Without them: the direct replay."""
     demos, E, task = ctx.demos, ctx.demos.n, ctx.task
     # The objects are placed anew for every replay / curriculum rollout (as on the real robot): the
     # recorded pose no longer fits exactly, which is why direct replay fails (GIPD Sec. III-A).
@@ -234,66 +261,151 @@ def _replay_rollout(ctx: Context, a_model, label: str) -> Episodes:
     demo = _demo_control_rate(demos, ctx.labels, LOG_EVERY)
     h_o = ctx.cfg.policy.obs_history
     ps0 = ex.ReplayState(frame=jnp.zeros((E,), jnp.int32), hist=jnp.zeros((E, h_o, demos.obs.shape[-1])), demo=demo)
-    return ctx.run("nominal", physics, ex.replay_policy(task, ctx.ticks, a_model), ps0, label=label)
+    return ctx.run("nominal", physics, ex.replay_policy(task, ctx.ticks, a_model, z_model), ps0, label=label)
 
 
-def _as_rollouts(eps: Episodes, reference_progress: np.ndarray | None) -> cur.Rollouts:
-    """Policy-rate :class:`curriculum.Rollouts` with outcomes Failed / Nice Try / Successful
-    (Nice Try: failed, but progressed further than the reference, e.g. its direct replay)."""
+def _success_frame(eps: Episodes, Tp: int) -> np.ndarray:
+    """``(E,)`` first policy frame of the recorded success event, -1 where none. The task's event
+    detector latches progress at 1 from the success on (``cmpjax.sim.tasks.events``), so the event
+    starts the final run of progress 1; a policy frame counts from its observation (the first log
+    entry of the step) on. An event after the last policy frame gives ``Tp`` (no complete frame)."""
+    at1 = eps.progress >= 1.0 - 1e-6
+    T = at1.shape[1]
+    below = ~at1
+    last_below = np.where(below.any(1), T - 1 - np.argmax(below[:, ::-1], 1), -1)
+    frame = np.minimum(-(-(last_below + 1) // eps.stride), Tp)
+    return np.where(at1[:, -1], frame, -1).astype(np.int32)
+
+
+def _policy_frames_any(x: np.ndarray, Tp: int, stride: int) -> np.ndarray:
+    """``(E, Tp)`` True where any log entry of the policy step is True."""
+    return x[:, :Tp * stride].reshape(x.shape[0], Tp, stride, *x.shape[2:]).any(2)
+
+
+def _reached_progress(r: cur.Rollouts, cfg: cur.CurriculumConfig) -> np.ndarray:
+    """``(E,)`` progress reached before each rollout's failure frontier (1 once its success event
+    was recorded)."""
+    _, frontier, _, _ = cur.episode_frontiers(r, cfg)
+    prog = np.asarray(r.progress)
+    t = np.arange(prog.shape[1])[None]
+    reached = np.max(np.where(t < np.asarray(frontier)[:, None], prog, 0.0), axis=1)
+    return np.where(np.asarray(r.complete_frame) >= 0, 1.0, reached)
+
+
+def _nice_try_reference(replay: Episodes, ctx) -> float | None:
+    """The direct replays' failure frontier in task-progress terms: the median progress the failing
+    replays reached before their failure frontier (None if every replay succeeded)."""
+    r = _as_rollouts(replay, None, ctx)
+    cfg = _curriculum_config(ctx)
+    r = r.replace(progress=jnp.asarray(replay.frames(replay.progress)[:, :r.obs.shape[1]], jnp.float32),
+                  complete_frame=jnp.asarray(_success_frame(replay, r.obs.shape[1])))
+    failed = np.asarray(cur.episode_frontiers(r, cfg)[2])        # admittance failures
+    if not failed.any():
+        return None
+    return float(np.median(_reached_progress(r, cfg)[failed]))
+
+
+def _as_rollouts(eps: Episodes, nice_try_ref: float | None, ctx=None) -> cur.Rollouts:
+    """Policy-rate :class:`curriculum.Rollouts` with outcomes Failed / Nice Try / Successful,
+    per-frame task progress, tool-object contact and the success-event frame.
+
+    Nice Try (partial progress): failed, but reached further than the direct replays' failure
+    frontier before its own failure (:func:`_nice_try_reference` plus ``timing.nice_try_margin``;
+    a rollout that reached its success event and was not terminated counts as having reached 1).
+    The reference is the replays' failure frontier pooled over the stage, not the progress of each
+    episode's own replay: every rollout places the objects anew, so one replay's progress is a
+    noisy reference for another placement, and any rollout that gets past the place where the
+    replays failed has made the partial progress Nice Try stands for. Contact: any log entry of
+    the policy step with a sensed force above ``timing.contact_force`` (0.5 N without ``ctx``)."""
+    t_cfg = None if ctx is None else ctx.cfg.timing
     obs = eps.frames(eps.obs)
     # An event anywhere inside a policy step counts for that frame.
     Tp = obs.shape[1]
-    ev = eps.events[:, :Tp * eps.stride].reshape(eps.n, Tp, eps.stride, -1).any(2)
+    ev = _policy_frames_any(eps.events, Tp, eps.stride)
+    complete = _success_frame(eps, Tp)
     # A failed episode without a persistent event stalled where its progress peaked: flag the frames
-    # after the peak (the "persistent stall" of Sec. III-A, read off the progress signal).
+    # after the peak (the "persistent stall" of Sec. III-A, read off the progress signal); not one
+    # that reached its success event (a termination failure, see curriculum.episode_frontiers).
     pf = eps.frames(eps.progress)[:, :Tp]
     after_peak = np.arange(Tp)[None, :] > np.argmax(pf >= pf.max(1, keepdims=True) - 0.01, axis=1)[:, None]
-    silent = ~eps.success & ~ev.any((1, 2))
+    silent = ~eps.success & ~ev.any((1, 2)) & (complete < 0)
     ev = np.concatenate([ev, (after_peak & silent[:, None])[..., None]], -1)
-    prog = eps.progress.max(1)
+    f_contact = 0.5 if t_cfg is None else t_cfg.contact_force
+    contact = _policy_frames_any(np.linalg.norm(eps.wrench[..., :3], axis=-1) > f_contact, Tp, eps.stride)
     outcome = np.where(eps.success, cur.SUCCESS, cur.FAILED)
-    if reference_progress is not None:
-        outcome = np.where(~eps.success & (prog > reference_progress + 0.05), cur.NICE_TRY, outcome)
     valid = np.ones(obs.shape[:2], bool)
-    return cur.Rollouts(obs=jnp.asarray(obs), valid=jnp.asarray(valid), events=jnp.asarray(ev),
-                        outcome=jnp.asarray(outcome, jnp.int32))
+    r = cur.Rollouts(obs=jnp.asarray(obs), valid=jnp.asarray(valid), events=jnp.asarray(ev),
+                     outcome=jnp.asarray(outcome, jnp.int32), complete_frame=jnp.asarray(complete),
+                     progress=jnp.asarray(pf, jnp.float32), contact=jnp.asarray(contact))
+    if t_cfg is not None and not t_cfg.contact_phase:
+        r = r.replace(progress=None, contact=None,
+                      complete_frame=jnp.asarray(np.where(eps.success, complete, -1), jnp.int32))
+    if nice_try_ref is not None:
+        margin = 0.02 if t_cfg is None else t_cfg.nice_try_margin
+        reached = _reached_progress(r.replace(progress=jnp.asarray(pf, jnp.float32),
+                                              complete_frame=jnp.asarray(complete)),
+                                    cur.CurriculumConfig(persist=1) if ctx is None else _curriculum_config(ctx))
+        outcome = np.where(~eps.success & (reached > nice_try_ref + margin), cur.NICE_TRY, outcome)
+        r = r.replace(outcome=jnp.asarray(outcome, jnp.int32))
+    return r
 
 
 def _curriculum_config(ctx):
     t = ctx.cfg.timing
     lead = max(1, int(round(t.lead_s / ctx.task.policy_dt)))
     return cur.CurriculumConfig(h_o=ctx.cfg.policy.obs_history, persist=1, lead=lead,
-                                margin=t.margin_frames, n_final=t.completion_frames)
+                                margin=t.margin_frames, n_final=max(1, t.completion_frames),
+                                z_window=t.completion_frames)
 
 
 def _fit_config(ctx):
     return cur.FitConfig(steps=ctx.cfg.timing.steps)
 
 
+def _label_summary(lab: cur.StageLabels, r: cur.Rollouts) -> dict:
+    """Label counts of one stage: admittance positives / negatives in succeeding and other rollouts,
+    completion positives / negatives."""
+    a, am, z, zm = (np.asarray(getattr(lab, k)) for k in ("a", "a_mask", "z", "z_mask"))
+    succ = np.asarray(r.outcome) == cur.SUCCESS
+    pos, neg = (a & am).sum(1), (~a & am).sum(1)
+    return {"a_pos_successful": int(pos[succ].sum()), "a_neg_successful": int(neg[succ].sum()),
+            "a_pos_unsuccessful": int(pos[~succ].sum()), "a_neg_unsuccessful": int(neg[~succ].sum()),
+            "z_pos": int((z & zm).sum()), "z_neg": int((~z & zm).sum())}
+
+
 def stage_curriculum(ctx: Context) -> dict:
-    """Replay (stage 0) then curriculum stages gated by the frozen predecessor (GIPD Sec. III-A)."""
+    """Replay (stage 0) then curriculum stages gated by the frozen predecessors (GIPD Sec. III-A):
+    the admittance model M_{k-1} and, with ``timing.z_in_rollouts``, the completion model Z_{k-1}
+    (fit on stages 0..k-1), which terminates a rollout once it reports completion. Admittance
+    labels mark the contact phase (``timing.contact_phase``, :mod:`curriculum`)."""
     replay = _replay_rollout(ctx, None, "replay")
     replay.save(ctx.path("replay.npz"))
-    ref_prog = replay.progress.max(1)
+    nice_ref = _nice_try_reference(replay, ctx)
     rollouts = {0: replay}
 
-    def rollout_fn(k, model):
-        eps = _replay_rollout(ctx, model, f"curriculum-{k}")
+    def rollout_fn(k, model, z_model=None):
+        eps = _replay_rollout(ctx, model, f"curriculum-{k}", z_model)
         eps.save(ctx.path(f"curriculum_{k}.npz"))
         rollouts[k] = eps
-        return _as_rollouts(eps, ref_prog)
+        return _as_rollouts(eps, nice_ref, ctx)
 
-    result = cur.run_curriculum(ctx.key_for("curriculum"), _as_rollouts(replay, None), rollout_fn,
-                                ctx.cfg.timing.stages, _curriculum_config(ctx), _fit_config(ctx))
+    result = cur.run_curriculum(ctx.key_for("curriculum"), _as_rollouts(replay, None, ctx), rollout_fn,
+                                ctx.cfg.timing.stages, _curriculum_config(ctx), _fit_config(ctx),
+                                with_z=ctx.cfg.timing.z_in_rollouts)
     _save_timing(ctx.path("timing_models.npz"), result.a_models[-1], result.z_model)
     atomic_savez(ctx.path("curriculum_labels.npz"),
                  **{f"{name}_{k}": np.asarray(getattr(lab, name)) for k, lab in enumerate(result.labels)
                     for name in ("hist", "a", "a_mask", "z", "z_mask")})
     summary = {}
+    if result.phase is not None:
+        summary["contact_phase_progress"] = [float(x) for x in np.asarray(result.phase)]
+    summary["nice_try_reference"] = nice_ref
     for k, eps in rollouts.items():
-        oc = np.asarray(_as_rollouts(eps, None if k == 0 else ref_prog).outcome)
+        r = result.batches[k]
+        oc = np.asarray(r.outcome)
         summary[f"stage_{k}"] = {"successful": int((oc == cur.SUCCESS).sum()), "nice_try": int((oc == cur.NICE_TRY).sum()),
-                                 "failed": int((oc == cur.FAILED).sum()), "reasons": count(eps.failure_reasons())}
+                                 "failed": int((oc == cur.FAILED).sum()), "reasons": count(eps.failure_reasons()),
+                                 "labels": _label_summary(result.labels[k], r)}
     return summary
 
 
