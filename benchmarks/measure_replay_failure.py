@@ -12,20 +12,24 @@ no force feedback):
 A replay failure is the task's physical success test failing; each failure is attributed to its
 first persistent event (contact_lost, stall, jam, slip; "no_contact" if the tool never touched the
 object, "none" if no event fired). Prints ONE JSON
-object. ``--quick``: 3 worlds per task.
+object. ``--quick``: 3 worlds per task. ``--camera``: the expert sees the objects through the GIPD
+experiment's default camera (``cmpjax.sim.camera``, ``camera.*`` of ``GIPDConfig``; the replay
+reads no object state); ``--privileged`` with it: the expert sees the truth, as in the demos stage.
 
-    python benchmarks/measure_replay_failure.py [--quick] [--n 16] [--tasks boxflip,mcb,lego]
+    python benchmarks/measure_replay_failure.py [--quick] [--n 16] [--tasks boxflip,mcb,lego] [--camera]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
 import jax
 import numpy as np
 
-from cmpjax.sim import experts
+from cmpjax.methods.gipd.config import CameraConfig
+from cmpjax.sim import camera, experts
 from cmpjax.sim.tasks import TASKS, get_task
 
 EVENTS = ("contact_lost", "stall", "jam", "slip")
@@ -45,12 +49,18 @@ def _first_events(events, fail_mask):
     return counts
 
 
-def measure(name: str, n: int, seed: int = 0) -> dict:
+def measure(name: str, n: int, seed: int = 0, use_camera: bool = False, privileged: bool = False) -> dict:
     task = get_task(name)
     out = {"task": name, "n": n}
     t0 = time.perf_counter()
     phys = task.sample_physics(jax.random.PRNGKey(seed), n, "nominal")
-    demo = experts.run(task, "nominal", phys, experts.get_expert(task))
+    cam = None
+    if use_camera:
+        c = dataclasses.asdict(CameraConfig())
+        c.pop("enabled")
+        cam = camera.camera_params(control_dt=task.control_dt, **c)
+        out["camera"], out["privileged"] = c, privileged
+    demo = experts.run(task, "nominal", phys, experts.get_expert(task), camera=cam, privileged=privileged)
     ok = np.asarray(demo.success)
     out["expert_success"] = float(ok.mean())
     rec = experts.recording(demo)
@@ -72,12 +82,14 @@ def main():
     ap.add_argument("--n", type=int, default=16)
     ap.add_argument("--tasks", default=",".join(TASKS.names(paper="gipd")))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--camera", action="store_true", help="the expert sees the objects through the default camera")
+    ap.add_argument("--privileged", action="store_true", help="with --camera: the expert sees the true state")
     a = ap.parse_args()
     n = 3 if a.quick else a.n
     dev = jax.devices()[0]
     res = {"device": getattr(dev, "device_kind", dev.platform), "platform": dev.platform, "backend": "mujoco",
            "replay": {"k_pos_N_per_m": experts.Replay().k_pos, "k_rot_Nm_per_rad": experts.Replay().k_rot},
-           "tasks": [measure(t, n, a.seed) for t in a.tasks.split(",")]}
+           "tasks": [measure(t, n, a.seed, a.camera, a.privileged) for t in a.tasks.split(",")]}
     print(json.dumps(res))
 
 

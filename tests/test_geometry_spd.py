@@ -253,3 +253,23 @@ def test_clip_spd_matches_numpy_eigen_clip(x64, rng):
     assert lam.min() >= lo - 1e-8 and lam.max() <= hi + 1e-8
     inside = (V * np.clip(w, 400.0, 1400.0)[:, None, :]) @ np.swapaxes(V, -1, -2)
     np.testing.assert_allclose(spd.clip_spd(inside, lo, hi), inside, atol=1e-8 * hi)
+
+
+def test_floored_airm_distance_is_finite_for_a_near_singular_prediction(rng):
+    """float32, as in training: a prediction with an eigenvalue of 1e-8 (an untrained network's
+    stiffness) gives the distance of its projection onto eigenvalues >= the floor (scipy's
+    generalized eigenvalues) and a finite gradient; a well-conditioned one the plain value exactly."""
+    B = _rand_spd(rng, 6).astype(np.float32)
+    V = np.linalg.qr(rng.normal(size=(6, 3, 3)))[0]
+    w = np.array([1e-8, 0.5, 2.0])
+    A = (V * w) @ np.swapaxes(V, -1, -2)
+    floor = 1e-3
+    A_proj = (V * np.maximum(w, floor)) @ np.swapaxes(V, -1, -2)
+    ref = np.array([np.sum(np.log(sl.eigh(b, a, eigvals_only=True)) ** 2) for a, b in zip(A_proj, B.astype(float))])
+    A32 = jnp.asarray(A, jnp.float32)
+    got = jax.jit(lambda a, b: spd.airm_distance_sq(a, b, eig_floor=floor))(A32, B)
+    np.testing.assert_allclose(got, ref, rtol=2e-3)
+    g = jax.jit(jax.grad(lambda a: spd.airm_distance_sq(a, B, eig_floor=floor).sum()))(A32)
+    assert np.isfinite(np.asarray(g)).all()
+    good = _rand_spd(rng, 6).astype(np.float32)
+    np.testing.assert_array_equal(spd.airm_distance_sq(good, B, eig_floor=floor), spd.airm_distance_sq(good, B))

@@ -273,8 +273,8 @@ def test_sampling_steps_are_an_execution_setting(run_dir):
             plans[method, steps] = np.asarray(jax.vmap(lambda ps, o: fn(ps, o, jax.random.PRNGKey(3))[1].p)(ps0, obs0))
         assert pipeline.method_policy(ctx, "acp", 2)[2].params.sample_steps == steps
     assert np.abs(plans["gipd", 1] - plans["gipd", 2]).max() > 1e-6
-    # the tiny run's DP (epsilon target, 12 training steps) has a clipped clean estimate whose plans
-    # can coincide; its policy is built for the steps asked for
+    # the tiny run's DP (12 training steps) can have a clipped clean estimate whose plans coincide;
+    # its policy is built for the steps asked for
     assert fns["dp", 1] is not fns["dp", 2]
 
 

@@ -297,6 +297,7 @@ def test_cli_errors_are_one_line_and_make_no_run_folder(tmp_path):
     script = os.path.join(os.path.dirname(__file__), "..", "experiments", "gipd_boxflip.py")
     for args, message in ((["eval.nominal_trials=abc"], "'eval.nominal_trials' in override 'eval.nominal_trials=abc' must be int"),
                           (["--config", "doesnotexist"], "presets: default, full, medium"),
+                          (["eval.challenging_trials=0"], "config key 'eval.challenging_trials' must be >= 1, got 0"),
                           (["--resume"], "--resume: no run folder found"),
                           (["--rerun", "demos"], "--rerun needs --resume")):
         res = subprocess.run([sys.executable, script, "--out", str(tmp_path), *args], capture_output=True, text=True)

@@ -482,14 +482,30 @@ def log_at(base, K) -> jnp.ndarray:
     return _congruence(Bh, _logm(_congruence(Bih, K)))
 
 
-def airm_distance_sq(A, B) -> jnp.ndarray:
+def airm_distance_sq(A, B, eig_floor: float | None = None) -> jnp.ndarray:
     """Squared AIRM distance ``||logm(A^(-1/2) B A^(-1/2))||_F^2`` (GIPD eq. 17), shape ``(...)``.
 
     Dimensionless (log of eigenvalue ratios); symmetric in A, B and invariant under
     ``A, B -> W A W^T, W B W^T``. Gradient finite at ``A == B`` (repeated eigenvalue 1).
+
+    ``eig_floor`` (same units as A; for a loss whose ``A`` is a prediction and ``B`` a well-conditioned
+    target): where A's smallest eigenvalue is below it, A is first projected onto eigenvalues
+    ``>= eig_floor`` (:func:`project_spd`) and the distance is taken from B's side, so a
+    near-singular A gives a large finite value and a finite gradient instead of the NaN of
+    ``A^(-1/2)`` in float32; elsewhere the value is exactly the plain one.
     """
-    Ai = _inv_sqrtm(_sym("A", A))
-    L = _logm(_congruence(Ai, _sym("B", B)))
+    A, B = _sym("A", A), _sym("B", B)
+    if eig_floor is None:
+        return _airm_sq(A, B)
+    bad = jax.lax.stop_gradient(~(eigvalsh3(A)[..., 0] >= eig_floor))
+    m = bad[..., None, None]
+    plain = _airm_sq(jnp.where(m, B, A), B)                           # 0 where bad (safe inputs)
+    robust = _airm_sq(B, project_spd(jnp.where(m, A, B), eig_floor))
+    return jnp.where(bad, robust, plain)
+
+
+def _airm_sq(A, B):
+    L = _logm(_congruence(_inv_sqrtm(A), B))
     return jnp.sum(L * L, axis=(-2, -1))
 
 

@@ -543,7 +543,8 @@ def initial_obs(task, condition: str, physics, backend: str = "mujoco"):
 
 
 def run(task, condition: str, physics, controller, *, state0=None, backend: str = "mujoco", key=None,
-        duration_s: float | None = None, n_threads: int | None = None):
+        duration_s: float | None = None, n_threads: int | None = None, camera=None,
+        privileged: bool = False):
     """Run ``controller`` (an expert, or ``Replay``) on B worlds through ``sim.rollout.rollout``,
     logging every control tick.
 
@@ -555,6 +556,8 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
         (e.g. an ``mjx`` backend with ``level_barriers`` or ``compiler_options``).  key: PRNG key
         (default 0).  n_threads: mujoco-backend workers, only with a backend kind.
       duration_s: default ``task.max_time_s``.
+      camera: ``sim.camera.CameraParams``: the logged ``policy_obs`` and, unless ``privileged``, the
+        controller see the objects through that camera.
 
     Returns:
       rollout.RolloutResult (log with leading (B, T) at the control rate).
@@ -574,7 +577,8 @@ def run(task, condition: str, physics, controller, *, state0=None, backend: str 
     return rollout.rollout(be, task, physics, _no_policy, _executor_for(controller),
                            key=jax.random.PRNGKey(0) if key is None else key,
                            impedance_params=ip, policy_state0=jnp.zeros((B,)), executor_state0=state0,
-                           states_batched=True, duration_s=duration_s, log_every=1)
+                           states_batched=True, duration_s=duration_s, log_every=1, camera=camera,
+                           privileged_executor=privileged)
 
 
 def _no_policy(ps, obs, k):

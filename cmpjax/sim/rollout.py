@@ -7,6 +7,9 @@
                        event_state, events = task.events_step(event_state, obs, wrench)
                        backend.step_control(worlds, tau, task.joint_torque(physics, obs, event_state))
 
+With ``camera`` (:mod:`cmpjax.sim.camera`) the policy and the executor get the camera's view of
+``obs`` (noisy, delayed object poses; the logged ``policy_obs`` too), events and physics the truth.
+
 All user functions are pure and written for ONE world; the rollout vmaps them. In a scene of
 ``A > 1`` arms (``task.robot_infos``) the sensing filter and the controller run per arm (vmapped
 over the leading arm axis of ``obs.robot``), the executor returns an ``ImpedanceRef`` with a
@@ -32,6 +35,7 @@ from flax import struct
 
 from cmpjax.control import impedance
 from cmpjax.control.impedance import ImpedanceParams, ImpedanceRef
+from cmpjax.sim import camera as cam
 from cmpjax.sim import sensing
 from cmpjax.sim.backends.protocol import Backend
 from cmpjax.sim.sensing import SensingParams
@@ -94,6 +98,7 @@ class _Carry:
     sensing_state: sensing.SensingState
     event_state: Pytree
     tau_prev: jnp.ndarray
+    camera_state: Pytree = None   # cam.CameraState per world, None without a camera
 
 
 class ParamFn(struct.PyTreeNode):
@@ -149,7 +154,8 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
             controller_fn: Callable | None = None, policy_state0: Pytree = (), executor_state0: Pytree = (),
             states_batched: bool = False, duration_s: float | None = None, log_every: int = 1,
             scan: bool | None = None, progress: Callable[[int, int], None] | None = None,
-            log_qpos: bool = False, event_state0: Pytree = None) -> RolloutResult:
+            log_qpos: bool = False, event_state0: Pytree = None,
+            camera: cam.CameraParams | None = None, privileged_executor: bool = False) -> RolloutResult:
     """Run a closed-loop batch of ``B = physics.qpos0.shape[0]`` worlds.
 
     Args:
@@ -180,6 +186,11 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
       event_state0: per-world initial event states ``(B, ...)`` instead of ``task.events_init()``
         for all (e.g. a simulated operator's parameters, which ``events_step`` and ``joint_torque``
         then read).
+      camera: a camera model (``camera.camera_params``) between the objects and every policy and
+        executor; None: they see the exact object state.
+      privileged_executor: with a camera, the executor still sees the true state (a scripted
+        demonstrator, as the human teacher sees the scene) while the policy and the logged
+        ``policy_obs`` get the camera's view.
 
     Returns:
       RolloutResult.
@@ -200,7 +211,8 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
         sensing_params = sensing.sensing_params(dt=task.control_dt)
     policy_fn, policy_params, policy_bound = _unbind(policy_fn)
     executor_fn, executor_params, executor_bound = _unbind(executor_fn)
-    hp = dict(impedance=impedance_params, sensing=sensing_params, key=key, policy_state0=policy_state0,
+    hp = dict(impedance=impedance_params, sensing=sensing_params, camera=camera,
+              privileged_executor=bool(privileged_executor), key=key, policy_state0=policy_state0,
               executor_state0=executor_state0, event_state0=event_state0, policy_params=policy_params, executor_params=executor_params)
     fns = _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks,
                      bool(states_batched))
@@ -216,6 +228,13 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
 
 _CACHE: dict = {}
 _TICK_CACHE: dict = {}
+_CAMERA_STREAM = 0x63616D   # fold_in tag of the camera's random numbers (the other streams stay as without one)
+
+
+def camera_view(camera_state, obs: SimObs) -> SimObs:
+    """What the policy and the executor of one world see: the camera's view (``camera_state``, a
+    ``cam.CameraState``), or ``obs`` without a camera (``None``)."""
+    return obs if camera_state is None else cam.view(camera_state, obs)
 
 
 def _cached(cache: dict, key_, task, build):
@@ -267,16 +286,22 @@ def _build_tick(task, executor_fn, executor_bound, controller_fn, B):
     def world_tick(carry: _Carry, obs, plan, t_plan, key, phys, hp):
         k_s, k_e = jax.random.split(key)
         s_state, wrench = sense(hp["sensing"], obs.robot, k_s, carry.sensing_state)
-        e_state, ref, *aux = executor(hp, carry.executor_state, plan, obs, wrench, t_plan, k_e)
+        seen = camera_view(carry.camera_state, obs)
+        shown = seen if carry.camera_state is None else jax.tree_util.tree_map(
+            lambda t, c: jnp.where(hp["privileged_executor"], t, c), obs, seen)
+        e_state, ref, *aux = executor(hp, carry.executor_state, plan, shown, wrench, t_plan, k_e)
         tau = ctrl(hp["impedance"], obs.robot, ref, carry.tau_prev)
         ev_state, events = task.events_step(carry.event_state, obs, wrench)
         jt = task.joint_torque(phys, obs, ev_state)
         jt = jnp.zeros((njt,), tau.dtype) if jt is None else jt
         log = dict(time=obs.time, tcp_pos=obs.robot.tcp_pos, tcp_quat=obs.robot.tcp_quat, tcp_vel=obs.robot.tcp_vel,
                    ref=ref, wrench=wrench, tau=tau, contact_force=obs.contact_force, body_pos=obs.body_pos,
-                   joint_pos=obs.joint_pos, policy_obs=task.observe(obs), events=events,
+                   joint_pos=obs.joint_pos, policy_obs=task.observe(seen), events=events,
                    aux=aux[0] if aux else {})
-        return (carry.replace(executor_state=e_state, sensing_state=s_state, event_state=ev_state, tau_prev=tau),
+        c_state = (None if hp["camera"] is None
+                   else cam.step(hp["camera"], carry.camera_state, obs, jax.random.fold_in(key, _CAMERA_STREAM)))
+        return (carry.replace(executor_state=e_state, sensing_state=s_state, event_state=ev_state, tau_prev=tau,
+                              camera_state=c_state),
                 tau.reshape(-1), jt, log)
 
     def batch_tick(carry, obs, plan, t_plan, i, phys, hp):
@@ -294,7 +319,7 @@ def _build_functions(task, policy_fn, policy_bound, executor_fn, executor_bound,
         return policy_fn(hp["policy_params"], *args) if policy_bound else policy_fn(*args)
 
     def batch_policy(carry, obs, p, hp):
-        ps, plan = jax.vmap(lambda *a: policy(hp, *a))(carry.policy_state, obs,
+        ps, plan = jax.vmap(lambda *a: policy(hp, *a))(carry.policy_state, jax.vmap(camera_view)(carry.camera_state, obs),
                                                         _world_keys(hp["key"], 2 * p * ticks, B))
         return carry.replace(policy_state=ps), plan
 
@@ -307,7 +332,9 @@ def _build_functions(task, policy_fn, policy_bound, executor_fn, executor_bound,
         return _Carry(policy_state=ps, executor_state=es, sensing_state=_broadcast(s0, B),
                       event_state=(_broadcast(task.events_init(), B) if hp["event_state0"] is None
                                    else jax.tree_util.tree_map(_strong, hp["event_state0"])),
-                      tau_prev=obs.robot.bias)
+                      tau_prev=obs.robot.bias,
+                      camera_state=(None if hp["camera"] is None else jax.vmap(cam.init, in_axes=(None, 0, 0))(
+                          hp["camera"], obs, _world_keys(jax.random.fold_in(hp["key"], _CAMERA_STREAM), 0, B))))
 
     def finish(log, obs, carry, status):
         success = jax.vmap(task.success)(obs, carry.event_state) & ~status.failed

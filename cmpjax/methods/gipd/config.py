@@ -56,7 +56,7 @@ class PolicyConfig:
     execute_steps: Optional[int] = None   # policy steps of each plan run before the next, every method; None: horizon // 2 (DP: 8 of 16)
     cond_boundary: bool = True    # GIPD and DP see their plan's boundary against the measured TCP (chain feedback)
     boundary_noise: tuple[float, ...] = (0.005, 0.05, 0.5, 0.35)   # training-boundary perturbation std: m, rad, log K, rad
-    boundary_noise_prob: float = 0.5   # share of training windows with a perturbed boundary
+    boundary_noise_prob: float = 0.0   # share of training windows with a perturbed boundary (0: none; see policy.py)
     loss_weights: Literal["balanced", "unit"] = "balanced"   # eq. 16: each term over its label scale, or all 1
 
     @property
@@ -116,7 +116,9 @@ class ACPConfig:
 @dataclass(frozen=True)
 class DPConfig:
     stiffness: float = 1500.0     # N/m, DP's fixed translational stiffness
-    prediction: Literal["epsilon", "sample"] = "epsilon"   # network target (Diffusion Policy: epsilon)
+    # network target: Diffusion Policy's is epsilon; at this preset's 1500 training steps the clean
+    # sample did better on validation worlds (docs/results/gipd_fidelity.md)
+    prediction: Literal["epsilon", "sample"] = "sample"
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,22 @@ class ExecutorConfig:
 class ImpedanceConfig:
     k_rot: float = 30.0           # Nm/rad
     damping_ratio: float = 1.0
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The objects as a camera sees them (``cmpjax.sim.camera``), for every method and in every
+    recorded observation; the scripted demonstrator sees the truth (as a human teacher sees the
+    scene) and the robot's own state stays exact. Off: the exact object state."""
+    enabled: bool = False
+    rate_hz: float = 30.0         # frames per second (sample-and-hold in between)
+    latency_s: float = 0.067      # image-to-use delay [s], rounded to whole frames
+    pos_std: float = 0.002        # m, per-frame position noise
+    rot_std: float = 0.02         # rad, per-frame orientation noise
+    joint_std: float = 0.02       # rad (m for sliders), per-frame noise of the object joints (MCB's lever)
+    bias_pos_std: float = 0.003   # m, per-episode calibration offset
+    bias_rot_std: float = 0.03    # rad
+    bias_joint_std: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -162,6 +180,7 @@ class GIPDConfig:
     dp: DPConfig = field(default_factory=DPConfig)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def check(self) -> None:
@@ -173,8 +192,8 @@ class GIPDConfig:
             if METHODS.get(m, what="eval.methods entry").paper != "gipd":
                 raise ConfigError(f"eval.methods entry {m!r} is not a GIPD-experiment method; "
                                   f"known: {', '.join(METHODS.names(paper='gipd'))}")
-        for name, v, lo in (("demos.n", self.demos.n, 2), ("eval.nominal_trials", self.eval.nominal_trials, 0),
-                            ("eval.challenging_trials", self.eval.challenging_trials, 0),
+        for name, v, lo in (("demos.n", self.demos.n, 2), ("eval.nominal_trials", self.eval.nominal_trials, 1),
+                            ("eval.challenging_trials", self.eval.challenging_trials, 1),
                             ("train.steps", self.train.steps, 1), ("policy.horizon", self.policy.horizon, 2),
                             ("policy.obs_history", self.policy.obs_history, 1), ("timing.stages", self.timing.stages, 1)):
             if v < lo:

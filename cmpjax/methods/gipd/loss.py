@@ -45,6 +45,12 @@ def direction_loss(n_hat, n, nu, gamma, eps=1e-6):
     return jnp.sum(w * err, axis=-1) / (jnp.sum(w, axis=-1) + eps)
 
 
+# Smallest predicted stiffness eigenvalue the eq. 17 term takes at face value, in the units of K
+# (the policy's k_ref: 1e-3 k_ref = 1.5 N/m at 1500 N/m); below it the prediction is floored there
+# (spd.airm_distance_sq): an untrained network's near-singular K otherwise gives NaN in float32.
+K_EIG_FLOOR = 1e-3
+
+
 def geometric_terms(pred: GIPTrajectory, target: GIPTrajectory, nu, gamma, eps=1e-6) -> dict:
     """Per-example terms ``L_p, L_R, L_K, L_n`` of eqs. 16-18, each of shape ``(...)`` (leading axes).
 
@@ -55,7 +61,7 @@ def geometric_terms(pred: GIPTrajectory, target: GIPTrajectory, nu, gamma, eps=1
     """
     L_p = jnp.mean(jnp.sum((pred.p - target.p) ** 2, axis=-1), axis=-1)
     L_R = jnp.mean(quat.distance(pred.q, target.q) ** 2, axis=-1)
-    L_K = jnp.mean(spd.airm_distance_sq(pred.K, target.K), axis=-1)
+    L_K = jnp.mean(spd.airm_distance_sq(pred.K, target.K, eig_floor=K_EIG_FLOOR), axis=-1)
     L_n = direction_loss(pred.n, target.n, nu, gamma, eps)
     return {"L_p": L_p, "L_R": L_R, "L_K": L_K, "L_n": L_n}
 

@@ -44,7 +44,7 @@ from cmpjax.methods.gipd.methods import batched, checkpoint_model, hold, restart
 from cmpjax.harness import results as hresults
 from cmpjax.harness.results import count
 from cmpjax.methods.gipd.report import render_report
-from cmpjax.sim import backends, experts, rollout, sharding
+from cmpjax.sim import backends, camera, experts, rollout, sharding
 from cmpjax.sim.tasks import TASKS, get_task
 
 # The executor's mode for the task's interaction axis (GIPD Table I).
@@ -82,6 +82,9 @@ class Context:
         self.exec_params = admittance.make_params(MODE[self.selection], **given)
         self.exec_init, self.executor_fn = ex.make_executor(self.exec_params, cfg.impedance.k_rot,
                                                              self.task.control_dt)
+        c = cfg.camera
+        self.camera = (camera.camera_params(control_dt=self.task.control_dt, **{
+            k: v for k, v in dataclasses.asdict(c).items() if k != "enabled"}) if c.enabled else None)
         self.key = jax.random.PRNGKey(cfg.seed)
         self.train_seed = cfg.seed if cfg.train_seed is None else cfg.train_seed
         self.train_key = jax.random.PRNGKey(self.train_seed)
@@ -132,9 +135,12 @@ class Context:
         return load_timing(self.path("timing_models.npz"), int(self.demos.obs.shape[-1]), self.cfg.policy.obs_history)
 
     def run(self, condition, physics, policy_fn, policy_state0, executor_fn=None, executor_state0=None,
-            label="rollout", key_name: str | None = None, log_qpos: bool = False) -> Episodes:
+            label="rollout", key_name: str | None = None, log_qpos: bool = False,
+            privileged: bool = False) -> Episodes:
         """One batched closed-loop rollout -> :class:`Episodes` (log at 50 Hz). Its key (policy and
-        sensor noise) is ``key_for(key_name or label)``; ``log_qpos`` keeps the scene's positions (clips)."""
+        sensor noise) is ``key_for(key_name or label)``; ``log_qpos`` keeps the scene's positions (clips).
+        With ``camera.enabled`` everything sees the objects through the camera, except a
+        ``privileged`` executor (the scripted demonstrator); the logged observations are the camera's."""
         B = int(physics.qpos0.shape[0])
         t0 = time.time()
         es0 = batched(self.exec_init(), B) if executor_state0 is None else executor_state0
@@ -145,7 +151,8 @@ class Context:
                                   executor_fn or self.executor_fn, key=self.key_for(key_name or label),
                                   impedance_params=self.imp, policy_state0=policy_state0, executor_state0=es0,
                                   states_batched=True, log_every=LOG_EVERY, duration_s=self.cfg.episode_s,
-                                  progress=lambda done, total: bar.update(1), log_qpos=log_qpos)
+                                  progress=lambda done, total: bar.update(1), log_qpos=log_qpos,
+                                  camera=self.camera, privileged_executor=privileged)
         eps = from_rollout(res, LOG_EVERY * self.task.control_dt, self.ticks // LOG_EVERY)
         self.log(f"  [{label}] {B} worlds x {eps.tcp_pos.shape[1] * eps.log_dt:.1f} s ({condition}) in "
                  f"{time.time() - t0:.0f} s: {int(eps.success.sum())}/{B} successful")
@@ -172,7 +179,7 @@ def stage_demos(ctx: Context) -> dict:
     """Scripted expert demonstrations on randomised nominal worlds; keep the successful ones."""
     n = ctx.cfg.demos.n
     physics = ctx.task.sample_physics(ctx.key_for("demos"), n, "nominal")
-    eps = ctx.run("nominal", physics, *expert_policy(ctx, "nominal", physics), label="demos")
+    eps = ctx.run("nominal", physics, *expert_policy(ctx, "nominal", physics), label="demos", privileged=True)
     keep = eps.success | ctx.cfg.demos.keep_failed
     if keep.sum() < 2:
         raise RuntimeError(f"only {int(keep.sum())}/{n} expert demonstrations succeeded; need >= 2")

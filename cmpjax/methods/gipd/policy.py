@@ -25,12 +25,15 @@ the decoder exact at the boundary (C1 pose joins, C0 stiffness and direction):
 
 1. the network sees where the chart sits: ``[(p_b - p_tcp) / 1 cm, 2 Log(q_b q_tcp^-1) / 0.1 rad,
    Mandel(logm(K_b / k_ref)), n_b]`` against the measured TCP pose;
-2. it is trained on the boundaries it meets at inference: with probability ``boundary_noise_prob``
-   a training boundary is perturbed (``boundary_noise`` standard deviations of position, rotation,
-   log-stiffness and direction) and the target is refitted from the perturbed boundary
-   (:func:`gip.fit`: the ProDMP from there that is closest to the labelled horizon), so the network
-   learns to steer a drifted chain back to the labels. The boundary's stiffness and direction rates
-   are those the chain passes (``chain_rates``: ``"pose"`` zeroes them in training too).
+2. the boundary's stiffness and direction rates are those the chain passes (``chain_rates``:
+   ``"pose"`` zeroes them in training too), so they are never out of distribution.
+
+An option, off by default: ``boundary_noise_prob > 0`` perturbs that share of the training
+boundaries (``boundary_noise`` standard deviations of position, rotation, log-stiffness and
+direction) and refits the target from there (:func:`gip.fit`), to teach the network to steer a
+drifted chain back. Measured on BoxFlip it breaks the closed loop (docs/results/gipd_fidelity.md):
+the TCP is not perturbed with the boundary, so the network learns that a reference ahead of the
+TCP is an error to remove, and the compliance offset that makes the contact force is exactly that.
 
 Fixing the charts per episode (eq. 10's reference ``K0``) was the alternative; it needs the chart
 centre apart from the boundary value throughout the decoder, and the conditioning above gives the
@@ -114,7 +117,7 @@ class PolicyConfig:
     k_ref: float = 1.0
     cond_boundary: bool = True
     boundary_noise: tuple = (0.005, 0.05, 0.5, 0.35)
-    boundary_noise_prob: float = 0.5
+    boundary_noise_prob: float = 0.0
     chain_rates: str = "pose"
     prediction: str = "sample"
 

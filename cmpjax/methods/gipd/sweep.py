@@ -66,7 +66,7 @@ def rollout_cells(ctx: pipeline.Context, method: str, condition: str, cells: lis
     if B > n:
         physics = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], B - n, 0)]), physics)
     fns = pipeline.expert_policy(ctx, cond, physics) if method == "expert" else pipeline.method_policy(ctx, method, B)
-    return ctx.run(cond, physics, *fns, label=f"sweep {method} {cond}"), n
+    return ctx.run(cond, physics, *fns, label=f"sweep {method} {cond}", privileged=method == "expert"), n
 
 
 def run_batch(ctx: pipeline.Context, method: str, condition: str, cells: list[dict], seeds, trials: int) -> dict:
