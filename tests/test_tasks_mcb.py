@@ -44,32 +44,56 @@ def test_low_friction_condition_changes_only_tip_friction():
     assert m0.geom_friction[m0.geom("lever_geom").id, 0] <= 0.1     # contact friction is the tip's
 
 
+class _Bench:
+    """C-engine bench: the lever at "off", the finger placed ``offset`` (3,) m from the push point on
+    its -x face (``CONTACT_R`` from the hinge) and pitched by ``pitch`` rad; the tool is driven by
+    force (:meth:`step`: translational force (3,) N, rotation held by a spring) while the lever
+    gets its bistable torque."""
+
+    def __init__(self, model, offset, pitch):
+        self.m, self.d = model, mujoco.MjData(model)
+        phi = -mcb.PHI0
+        self.a, self.n = (np.asarray(v) for v in mcb.lever_axes(jnp.asarray(phi)))
+        c = np.asarray(mcb.SWITCH_POS) + mcb.CONTACT_R * self.a + 0.5 * mcb.LEVER_T * self.n + offset
+        self.jq = {j: model.jnt_qposadr[model.joint(j).id] for j in ("tool_x", "tool_ry", "lever_hinge")}
+        self.d.qpos[self.jq["tool_x"]:self.jq["tool_x"] + 3] = c - np.asarray(mcb.TOOL_START)
+        self.d.qpos[self.jq["tool_ry"]] = pitch
+        self.d.qpos[self.jq["lever_hinge"]] = phi
+        self.lever_dof, self.tool_dof = (model.jnt_dofadr[model.joint(j).id] for j in ("lever_hinge", "tool_x"))
+        self.act = [model.actuator(f"{j}_motor").id for j in ("tool_x", "tool_y", "tool_z", "tool_rx", "tool_ry", "tool_rz")]
+        self.rot0 = self.rot.copy()
+        mujoco.mj_forward(model, self.d)
+
+    @property
+    def rot(self):
+        return self.d.qpos[self.jq["tool_ry"] - 1:self.jq["tool_ry"] + 2]
+
+    @property
+    def tcp(self):
+        return self.d.site_xpos[self.m.site("tcp").id]
+
+    @property
+    def phi(self):
+        return float(self.d.qpos[self.jq["lever_hinge"]])
+
+    def step(self, force):
+        self.d.qfrc_applied[self.lever_dof] = float(mcb.bistable_torque(self.phi))
+        self.d.ctrl[self.act] = np.concatenate([force, -5.0 * (self.rot - self.rot0)])
+        mujoco.mj_step(self.m, self.d)
+
+
 def _press(model, tangential):
-    """C-engine press test: finger normal to the lever's off-side face at CONTACT_R, pushing 1 N
-    into it plus ``tangential`` N along the lever toward its tip, 0.2 s; returns the finger's
-    displacement along the lever [m] and the friction coefficients of the first contacts."""
-    d = mujoco.MjData(model)
-    phi = -mcb.PHI0
-    a, n = (np.asarray(v) for v in mcb.lever_axes(jnp.asarray(phi)))
-    c = np.asarray(mcb.SWITCH_POS) + mcb.CONTACT_R * a + 0.5 * mcb.LEVER_T * n
-    jq = {j: model.jnt_qposadr[model.joint(j).id] for j in ("tool_x", "tool_ry", "lever_hinge")}
-    d.qpos[jq["tool_x"]:jq["tool_x"] + 3] = c - np.asarray(mcb.TOOL_START) - 1e-4 * n
-    d.qpos[jq["tool_ry"]] = phi
-    d.qpos[jq["lever_hinge"]] = phi
-    lever_dof = model.jnt_dofadr[model.joint("lever_hinge").id]
-    act = [model.actuator(f"{j}_motor").id for j in ("tool_x", "tool_y", "tool_z", "tool_rx", "tool_ry", "tool_rz")]
-    q_rot0 = d.qpos[jq["tool_ry"] - 1:jq["tool_ry"] + 2].copy()
-    mujoco.mj_forward(model, d)
-    p0 = d.site_xpos[model.site("tcp").id].copy()
-    F = -1.0 * n + tangential * a
+    """Finger normal to the lever's off-side face at the push point, pushing 1 N into it plus
+    ``tangential`` N along the lever toward its tip, 0.2 s; returns the finger's displacement
+    along the lever [m] and the friction coefficients of the first contacts."""
+    n0 = np.asarray(mcb.lever_axes(jnp.asarray(-mcb.PHI0))[1])
+    b = _Bench(model, -1e-4 * n0, -mcb.PHI0 + mcb.TILT)
+    p0 = b.tcp.copy()
     fr = []
     for _ in range(200):
-        d.qfrc_applied[lever_dof] = float(mcb.bistable_torque(d.qpos[jq["lever_hinge"]]))
-        rot = d.qpos[jq["tool_ry"] - 1:jq["tool_ry"] + 2]
-        d.ctrl[act] = np.concatenate([F, -5.0 * (rot - q_rot0)])
-        mujoco.mj_step(model, d)
-        fr = fr or [d.contact[i].friction[0] for i in range(d.ncon)]
-    return float(np.dot(d.site_xpos[model.site("tcp").id] - p0, a)), fr
+        b.step(-1.0 * b.n + tangential * b.a)
+        fr = fr or [b.d.contact[i].friction[0] for i in range(b.d.ncon)]
+    return float(np.dot(b.tcp - p0, b.a)), fr
 
 
 def test_slippery_tip_slides_off_where_nominal_tip_sticks():
@@ -92,3 +116,37 @@ def test_expert_toggles_and_do_nothing_fails():
     e = res.log.events
     assert not np.asarray(e.contact_lost)[:2].any() and not np.asarray(e.contact)[2].any()
     assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (11,)
+
+
+def _horizontal_push(model, kz, dz):
+    """A push that ignores the lever's rotation: the finger, level and starting 3 mm off the face at
+    the push point raised by ``dz`` m, tracks a reference moving along +x at 5 cm/s (1500 N/m) and
+    holds its height with stiffness ``kz`` N/m, 1.5 s. Returns (largest lever angle [rad], final
+    TCP height above the hinge [m])."""
+    n0 = np.asarray(mcb.lever_axes(jnp.asarray(-mcb.PHI0))[1])
+    b = _Bench(model, 3e-3 * n0 + np.array([0.0, 0.0, dz]), 0.0)
+    p0, phi_max = b.tcp.copy(), b.phi
+    for k in range(1500):
+        p, v = b.tcp, b.d.qvel[b.tool_dof:b.tool_dof + 3]
+        x_ref = p0[0] + min(0.05 * k * model.opt.timestep, 0.02)
+        b.step([1500.0 * (x_ref - p[0]) - 60 * v[0], -1500.0 * (p[1] - p0[1]) - 60 * v[1],
+                -kz * (p[2] - p0[2]) - 0.05 * kz * v[2]])
+        phi_max = max(phi_max, b.phi)
+    return phi_max, float(b.tcp[2] - mcb.SWITCH_POS[2])
+
+
+def test_resistance_drives_the_finger_off_the_rounded_tip():
+    """The lever leans away from the robot, so its resistance pushes the finger toward the tip: a
+    vertically compliant horizontal push rides over the tip with the slippery tip and toggles with
+    the nominal one; 2 mm too high (the margin is 1.5 mm) it rides over with either."""
+    nom, low = TASK.model("nominal"), TASK.model("low_friction")
+    over = mcb.LEVER_LEN + 0.5 * mcb.LEVER_T          # the TCP ends above the tip: it rode over
+    phi, z = _horizontal_push(nom, 300.0, 0.0)
+    assert phi > mcb.PHI_ON and z < over
+    phi, z = _horizontal_push(low, 300.0, 0.0)
+    assert phi < 0.0 and z > over                      # never reached the barrier
+    for model in (nom, low):
+        phi, z = _horizontal_push(model, 3000.0, 0.002)
+        assert phi < 0.0 and z > over
+    assert mcb.TAU_PEAK / mcb.CONTACT_R == pytest.approx(7.0)
+    assert mcb.LEVER_LEN - mcb.CONTACT_R == pytest.approx(0.0015)

@@ -157,7 +157,7 @@ class MCBExpert:
         ref = jnp.where(phase == 0, approach, jnp.where(phase == 1, p_face, retreat))
         K = jnp.where(phase == 1, _aniso_K(n, self.k_par, self.k_perp), self.k_perp * jnp.eye(3))
         wff = jnp.concatenate([-force * n, jnp.zeros(3)])
-        quat = quaternion.multiply(quaternion.exp(jnp.stack([0.0, phi, 0.0])),
+        quat = quaternion.multiply(quaternion.exp(jnp.stack([0.0, phi + _mcb.TILT, 0.0])),
                                    jnp.asarray(_mcb.TOOL_QUAT, jnp.float32))
         out = impedance.impedance_ref(ref, quat, K, _ROT_K * jnp.eye(3), wrench_ff=wff)
         return FacePushState(phase=phase, ref=ref, force=force), out

@@ -1,11 +1,23 @@
 """MCB switch toggling (GIPD Sec. IV, Fig. 3 middle): push a small bistable lever through its
-resistive snap-through with a finger whose tip must stay engaged.
+resistive snap-through with a finger that must stay on its rounded tip.
 
-Scene (world = robot base frame, m): a fixed switch housing (box) mounted on a plate; a lever
-(box, ``LEVER_T`` thick along x, ``LEVER_W`` = 4 mm wide along y, ``LEVER_LEN`` long) on a hinge
-about world y at the housing top. Lever angle ``phi`` (0 = upright, > 0 = tip toward +x) has hard
-stops at ``+-PHI_STOP``; "off" is ``-PHI0``, "on" is ``+PHI0``. The finger tool (pointing +x)
-pushes the lever's -x face near its tip along the lever's arc.
+Scene (world = robot base frame, m): a fixed switch housing (box) on a plate, tilted by ``TILT``
+about world y (away from the robot); a lever (capsule of radius ``LEVER_T / 2``, ``LEVER_W`` = 4 mm
+wide along y, ``LEVER_LEN`` from the hinge to the rounded tip) on a hinge about world y at the
+housing top. Lever angle ``phi`` (relative to the housing: 0 = the housing's upright, > 0 = tip
+toward +x) has hard stops at ``+-PHI_STOP``; "off" is ``-PHI0``, "on" is ``+PHI0``. Its world angle
+from vertical is ``phi + TILT``, positive over the whole stroke: the lever leans away from the
+robot. The finger tool (pointing +x) pushes the lever's -x face ``TIP_MARGIN`` = 1.5 mm short of
+its tip (``CONTACT_R`` from the hinge).
+
+Why the tilt, the short margin and the force (GIPD issue 29, item 5; the paper's switch is a real
+MCB): the face normal has an upward component over the whole stroke, so the lever's resistance
+drives a pushing finger toward the tip's free end. A horizontal push that is compliant vertically
+rides up over the rounded tip with the slippery tip (friction 0.1) and toggles with the nominal
+one; a push 2 mm above the push point (the margin is 1.5 mm) rides over it with either
+(``tests/test_tasks_mcb.py``). Pushing along the face normal, as the expert does, toggles with
+both. The peak resistance, ``TAU_PEAK / CONTACT_R`` = 7 N at the push point, needs a deliberate
+push: a stiff tracker must lead its reference by F / K.
 
 Bistable torque (reconstruction; the paper only says "resistive switch transition"): the lever
 carries a double-well potential ``V = a (phi^2 - PHI0^2)^2`` whose torque
@@ -42,17 +54,23 @@ from cmpjax.sim.types import PhysicsParams, SensorSpec, SimObs
 
 # Geometry [m], angles [rad], torques [Nm] (reconstruction).
 SWITCH_POS = (0.5, 0.0, 0.06)           # hinge position (top of the housing) at the nominal placement
-LEVER_LEN, LEVER_T, LEVER_W = 0.018, 0.004, 0.004
-PHI0 = math.radians(25.0)               # stable off/on angles -+PHI0
+LEVER_LEN, LEVER_T, LEVER_W = 0.018, 0.004, 0.004   # hinge to tip, thickness (x), width (y)
+TILT = math.radians(30.0)               # housing tilt about world y (away from the robot)
+PHI0 = math.radians(25.0)               # stable off/on angles -+PHI0 (relative to the housing)
 PHI_STOP = math.radians(32.0)           # hard stops
 PHI_ON = math.radians(12.0)             # toggled threshold (well past the barrier at 0)
-TAU_PEAK = 0.035                        # peak resistive torque
+TIP_MARGIN = 0.0015                     # push point short of the lever tip
+CONTACT_R = LEVER_LEN - TIP_MARGIN      # push point distance from the hinge along the lever
+F_PEAK = 7.0                            # peak resistance at the push point [N]
+TAU_PEAK = F_PEAK * CONTACT_R           # peak resistive torque
 BISTABLE_A = TAU_PEAK * 3 * math.sqrt(3) / (8 * PHI0 ** 3)
-LEVER_DAMPING, LEVER_ARMATURE = 2e-4, 2e-5
-CONTACT_R = 0.013                        # push point distance from the hinge along the lever
+# The mechanism's reflected inertia and damping scale with its spring (x TAU_PEAK / 0.035 Nm, the
+# torque they were set for): the snap keeps its time course, and the torque, held over a control
+# tick, stays stable (at 2e-5 kg m^2 this stiffer well diverges within 0.5 s).
+LEVER_DAMPING, LEVER_ARMATURE = 2e-4 * TAU_PEAK / 0.035, 2e-5 * TAU_PEAK / 0.035
 FRICTION = {"nominal": 0.8, "low_friction": 0.1, "lever": 0.1}
 TOOL_QUAT = (math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0)   # finger along world +x
-TOOL_START = (SWITCH_POS[0] - 0.03, 0.0, SWITCH_POS[2] + 0.011)
+TOOL_START = (SWITCH_POS[0] - 0.03, 0.0, SWITCH_POS[2] + CONTACT_R * math.cos(TILT - PHI0))
 
 CONDITIONS = ("nominal", "low_friction")
 ALIASES = {"challenging": "low_friction"}
@@ -70,8 +88,9 @@ def bistable_torque(phi) -> jnp.ndarray:
 
 
 def lever_axes(phi):
-    """(a, n): lever axis (3,) and the outward normal (3,) of its -x face at angle ``phi``."""
-    s, c = jnp.sin(phi), jnp.cos(phi)
+    """(a, n): lever axis (3,) and the outward normal (3,) of its -x face at lever angle ``phi``
+    (relative to the housing; the world angle from vertical is ``phi + TILT``)."""
+    s, c = jnp.sin(phi + TILT), jnp.cos(phi + TILT)
     z = jnp.zeros_like(phi)
     return jnp.stack([s, z, c], -1), jnp.stack([-c, z, s], -1)
 
@@ -103,7 +122,7 @@ class MCB(Task):
         w = spec.worldbody
         w.add_geom(name="plate", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.06, 0.06, 0.005],
                    pos=[SWITCH_POS[0] + 0.04, 0, SWITCH_POS[2] - 0.02], rgba=[0.3, 0.3, 0.3, 1])
-        sw = w.add_body(name="switch", pos=list(SWITCH_POS))
+        sw = w.add_body(name="switch", pos=list(SWITCH_POS), quat=[math.cos(TILT / 2), 0, math.sin(TILT / 2), 0])
         sw.add_geom(name="housing", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.009, 0.009, 0.0075],
                     pos=[0, 0, -0.0075 - 0.0005], rgba=[0.9, 0.9, 0.9, 1])
         lever = sw.add_body(name="lever")
@@ -111,8 +130,9 @@ class MCB(Task):
         robots.limit_hinge(spec, j, -PHI_STOP, PHI_STOP)
         j.damping = [LEVER_DAMPING, 0, 0]
         j.armature = LEVER_ARMATURE
-        lever.add_geom(name="lever_geom", type=mujoco.mjtGeom.mjGEOM_BOX,
-                       size=[LEVER_T / 2, LEVER_W / 2, LEVER_LEN / 2], pos=[0, 0, LEVER_LEN / 2], mass=0.002,
+        r = LEVER_T / 2   # capsule: the tip's hemisphere ends at LEVER_LEN
+        lever.add_geom(name="lever_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
+                       fromto=[0, 0, 0, 0, 0, LEVER_LEN - r], mass=0.002,
                        friction=[FRICTION["lever"], 0.005, 1e-4], rgba=[0.2, 0.2, 0.2, 1])
         # The lever must not collide with its own housing (it sits in a slot).
         spec.add_exclude(bodyname1="switch", bodyname2="lever")
