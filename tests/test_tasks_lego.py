@@ -83,3 +83,49 @@ def test_expert_inserts_and_do_nothing_fails():
     assert np.asarray(res.success).tolist() == [True, True, False]
     assert TASK.observe(jax.tree_util.tree_map(lambda x: x[0], res.final_obs)).shape == (14,)
     assert not np.asarray(res.log.events.contact)[2].any()
+
+
+def _press_down(model, force_fn, seconds):
+    """C-engine press: the brick starts aligned over the post; the tool's z is driven by
+    ``force_fn(k, z, vz)`` [N, upward positive], its other axes held stiffly. Returns the insertion
+    depth (T,) [m] and the applied downward force (T,) [N]."""
+    import mujoco
+    d = mujoco.MjData(model)
+    joints = ("tool_x", "tool_y", "tool_z", "tool_rx", "tool_ry", "tool_rz")
+    adr = [model.jnt_qposadr[model.joint(j).id] for j in joints]
+    dof = [model.jnt_dofadr[model.joint(j).id] for j in joints]
+    act = [model.actuator(f"{j}_motor").id for j in joints]
+    mujoco.mj_forward(model, d)
+    q0 = d.qpos[adr].copy()
+    gains = np.array([2000.0, 2000.0, 0.0, 20.0, 20.0, 20.0])
+    depth, push = [], []
+    for k in range(int(seconds / model.opt.timestep)):
+        u = -gains * (d.qpos[adr] - q0) - 0.05 * gains * d.qvel[dof]
+        u[2] = force_fn(k, d.qpos[adr[2]] - q0[2], d.qvel[dof[2]])
+        d.ctrl[act] = u
+        mujoco.mj_step(model, d)
+        depth.append(-(d.qpos[adr[2]] - q0[2]) - lego.START_HEIGHT)
+        push.append(-u[2])
+    return np.array(depth), np.array(push)
+
+
+def test_press_fit_needs_10_to_20_newtons():
+    """Pressed in slowly (a stiff tracker at 1 cm/s), the brick needs 10-20 N over the pads just
+    before it seats, and none before the pads; a constant 3 N push, enough for a slip fit, stops
+    short of the seat (descending at most 1.5 cm/s, so not by impact)."""
+    m = TASK.model()
+    dt = m.opt.timestep
+    depth, push = _press_down(m, lambda k, z, vz: 2e4 * (-0.01 * k * dt - z) - 280.0 * vz, 3.2)
+    before_pads = depth < lego.POST_H - lego.CLUTCH_Z0 - lego.CLUTCH_H
+    assert depth.max() > lego.SEAT_DEPTH and push[before_pads & (depth > 0)].max() < 2.0
+    at_seat = push[np.argmax(depth > lego.SEAT_DEPTH - 2e-4)]
+    assert 10.0 < at_seat < 20.0, at_seat
+    depth, _ = _press_down(m, lambda k, z, vz: -3.0 - 200.0 * vz, 3.0)     # at most 1.5 cm/s
+    assert depth.max() < lego.SEAT_DEPTH
+
+
+def test_diagonal_starts_lie_inside_the_demonstrations_support():
+    """The diagonal condition is the corner of the nominal start distribution (the demonstrations'),
+    not outside it."""
+    assert TASK.diagonal_offset[1] <= TASK.nominal_offset * math.sqrt(2)
+    assert TASK.diagonal_yaw[1] <= TASK.nominal_yaw

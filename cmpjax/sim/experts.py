@@ -168,10 +168,12 @@ class MCBExpert:
 # ------------------------------------------------------------------------------------------------
 @struct.dataclass
 class LegoExpertState:
-    """phase: 0 align above the post, 1 insert (and keep pressing once seated); ref: (3,) [m]."""
+    """phase: 0 align above the post, 1 insert (and keep pressing once seated); ref: (3,) [m];
+    force: () downward feed-forward force [N]."""
 
     phase: jnp.ndarray
     ref: jnp.ndarray
+    force: jnp.ndarray
 
 
 def _yaw(q):
@@ -181,21 +183,24 @@ def _yaw(q):
 
 class LegoExpert:
     """Privileged LEGO expert: align the cavity over the post (position and yaw modulo 90 deg, from
-    the post pose), descend at ``v_insert`` with a downward feed-forward force ``f_down``, compliant
-    along z (``k_z``) and moderately stiff laterally (``k_lat``, so the chamfer can centre the
-    brick), and keep pressing once seated."""
+    the post pose), descend at ``v_insert`` with a downward feed-forward force that starts at
+    ``f_down`` and rises (``k_force`` N per m/s of missing descent speed, per second, up to
+    ``f_max``) while the press fit holds the brick back, compliant along z (``k_z``) and moderately
+    stiff laterally (``k_lat``, so the chamfer can centre the brick), and keep pressing once seated."""
 
-    def __init__(self, task, *, v_align=0.05, v_insert=0.03, f_down=3.0, k_z=300.0, k_lat=1000.0,
-                 k_align=1500.0, hover=0.003, tol_xy=2e-4, tol_yaw=math.radians(0.3)):
+    def __init__(self, task, *, v_align=0.05, v_insert=0.03, f_down=3.0, k_force=2000.0, f_max=25.0, k_z=300.0,
+                 k_lat=1000.0, k_align=1500.0, hover=0.003, tol_xy=2e-4, tol_yaw=math.radians(0.3)):
         self.task = task
         self.dt = task.control_dt
         self.v_align, self.v_insert, self.f_down = v_align, v_insert, f_down
+        self.k_force, self.f_max = k_force, f_max
         self.k_z, self.k_lat, self.k_align, self.hover = k_z, k_lat, k_align, hover
         self.tol_xy, self.tol_yaw = tol_xy, tol_yaw
         self.drop = _lego.CAP_T + _lego.CAVITY_DEPTH   # TCP height above the cavity opening
 
     def init(self, obs: SimObs) -> LegoExpertState:
-        return LegoExpertState(phase=jnp.asarray(0, jnp.int32), ref=obs.robot.tcp_pos)
+        return LegoExpertState(phase=jnp.asarray(0, jnp.int32), ref=obs.robot.tcp_pos,
+                               force=jnp.asarray(self.f_down, jnp.float32))
 
     def step(self, s: LegoExpertState, obs: SimObs, wrench):
         r = obs.robot
@@ -214,9 +219,12 @@ class LegoExpert:
         ref = jnp.where(phase == 0, ref_align, ref_insert)
         ez = jnp.array([0.0, 0.0, 1.0])
         K = jnp.where(phase == 0, self.k_align * jnp.eye(3), _aniso_K(ez, self.k_z, self.k_lat))
-        wff = jnp.where(phase == 1, -self.f_down, 0.0) * jnp.concatenate([ez, jnp.zeros(3)])
+        slow = self.v_insert + r.tcp_vel[2]          # missing descent speed [m/s]
+        force = jnp.clip(s.force + self.k_force * slow * self.dt, self.f_down, self.f_max)
+        force = jnp.where(phase == 1, force, self.f_down)
+        wff = jnp.where(phase == 1, -force, 0.0) * jnp.concatenate([ez, jnp.zeros(3)])
         out = impedance.impedance_ref(ref, quat, K, _ROT_K * jnp.eye(3), wrench_ff=wff)
-        return LegoExpertState(phase=phase, ref=ref), out
+        return LegoExpertState(phase=phase, ref=ref, force=force), out
 
 
 # ------------------------------------------------------------------------------------------------

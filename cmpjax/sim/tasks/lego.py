@@ -8,13 +8,22 @@ are children of the tool's end-effector body: a "grasp" with no slip): a cap and
 square cavity of half side ``POST_A + CLEARANCE / 2``, opening downward. All collision geoms are
 boxes (box-box and box-plane pairs only, MJX-compatible).
 
+A press fit (GIPD issue 29, item 5; a real brick's studs clutch): over the last
+``CLUTCH_H`` of the post's height, four wedge pads on its side faces widen it from flush to
+``CLUTCH_INTERFERENCE`` beyond the cavity at the bottom, so the last ~2.5 mm of insertion press the
+walls onto the pads through MuJoCo's soft contacts and need 10-20 N
+(``docs/results/gipd_tasks.md``); a brick that is only lowered stops short of the seat.
+
 Physics of failure: a lateral offset larger than the chamfer lands the walls on the post top
 (stall); an offset within the chamfer needs lateral compliance to slide in (a laterally stiff
 tool wedges on the chamfer: jam with lateral loading); a yaw error beyond ~``CLEARANCE / POST_A``
-rad makes the square cavity bind on the post corners (jam).
+rad makes the square cavity bind on the post corners (jam); too little downward force stalls on
+the press fit.
 
-Conditions: ``"nominal"`` (start above the post, small offsets); ``"diagonal"`` (alias
-``"challenging"``): start displaced diagonally by 15-25 mm and yawed by 20-35 deg.
+Conditions: ``"nominal"``: the brick starts up to ``nominal_offset`` = 10 mm off the post per axis
+and yawed up to 20 deg (the demonstrations are spread over these starts); ``"diagonal"`` (alias
+``"challenging"``): the corners of that support, displaced 10-14 mm along a diagonal and yawed
+15-20 deg (inside the demonstrations' support, at its least dense part).
 
 Progress = insertion depth / ``SEAT_DEPTH``; success = depth >= ``SEAT_DEPTH`` (the brick's walls
 within 0.5 mm of the baseplate, i.e. fully pressed down) with the cavity centred on the post
@@ -43,6 +52,8 @@ CLEARANCE = 0.0004                     # total (0.2 mm per side)
 WALL_T, CAVITY_DEPTH, CAP_T = 0.003, 0.012, 0.003
 SEAT_DEPTH = 0.0095                     # walls within 0.5 mm of the baseplate
 FRICTION = 0.4
+CLUTCH_H, CLUTCH_Z0 = 0.003, 0.0005     # press-fit pads: height, bottom above the baseplate
+CLUTCH_INTERFERENCE = 0.0001            # pads beyond the cavity wall at their bottom (flush with the post at the top)
 BRICK_MASS = 0.01
 TOOL_QUAT = (0.0, 1.0, 0.0, 0.0)       # tool z -> world -z (brick opening faces down)
 START_HEIGHT = 0.02                     # brick opening above the post top at start
@@ -74,10 +85,10 @@ class Lego(Task):
                                   n_stall=150, dt=0.002)
     post_range = 0.003                  # post placement jitter [m], uniform +- in x and y
     post_yaw_range = math.radians(1.0)
-    nominal_offset = 0.002              # brick start lateral offset [m], uniform +- (nominal)
-    nominal_yaw = math.radians(3.0)
-    diagonal_offset = (0.015, 0.025)    # diagonal start: distance range [m] along a diagonal
-    diagonal_yaw = (math.radians(20.0), math.radians(35.0))
+    nominal_offset = 0.010              # brick start lateral offset [m], uniform +- per axis (nominal)
+    nominal_yaw = math.radians(20.0)
+    diagonal_offset = (0.010, 0.014)    # diagonal start: distance range [m] along a diagonal (inside the nominal square)
+    diagonal_yaw = (math.radians(15.0), math.radians(20.0))
 
     def build_spec(self, condition: str = "nominal") -> mujoco.MjSpec:
         _condition(condition)
@@ -101,10 +112,22 @@ class Lego(Task):
             q = quaternion.exp(jnp.asarray(axis, jnp.float32) * (math.pi / 4))
             post.add_geom(name=f"post_chamfer_{name}", type=box, size=along,
                           pos=[ex * (a - c), ey * (a - c), h - c], quat=[float(v) for v in q], friction=fr, rgba=rgba)
+        # Press-fit pads: boxes tilted about their face's horizontal axis, so the outer face runs from the
+        # post face (top) to CLUTCH_INTERFERENCE beyond the cavity wall (bottom).
+        inner = a + CLEARANCE / 2
+        t_pad = 0.0005
+        beta = math.atan2(inner + CLUTCH_INTERFERENCE - a, CLUTCH_H)
+        r_pad = (a + inner + CLUTCH_INTERFERENCE) / 2 - t_pad * math.cos(beta)
+        for name, (ex, ey), axis in (("px", (1, 0), (0, -1, 0)), ("nx", (-1, 0), (0, 1, 0)),
+                                     ("py", (0, 1), (1, 0, 0)), ("ny", (0, -1), (-1, 0, 0))):
+            q = quaternion.exp(jnp.asarray(axis, jnp.float32) * beta)   # tilts the pad's top inward
+            size = [t_pad, a - c, CLUTCH_H / 2] if ex else [a - c, t_pad, CLUTCH_H / 2]
+            post.add_geom(name=f"post_clutch_{name}", type=box, size=size,
+                          pos=[ex * r_pad, ey * r_pad, CLUTCH_Z0 + CLUTCH_H / 2], quat=[float(v) for v in q],
+                          friction=fr, rgba=rgba)
         robots.add_tool(spec, tip="none", pos=(POST_POS[0], POST_POS[1], POST_H + START_HEIGHT + CAVITY_DEPTH + CAP_T),
                  quat=TOOL_QUAT)
         ee = spec.body("tool_ee")
-        inner = a + CLEARANCE / 2
         half_out = inner + WALL_T
         zc = CAP_T + CAVITY_DEPTH / 2       # wall centre along the tool z axis (downward)
         brgba = [0.1, 0.3, 0.9, 1]
