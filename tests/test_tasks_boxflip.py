@@ -1,5 +1,7 @@
 """BoxFlip scene: conditions, randomisation, physics of the heavy box, expert vs do-nothing."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,6 +93,18 @@ def test_heavy_box_resists_a_push_that_flips_the_nominal_one():
         res = experts.run(TASK, cond, phys, capped, duration_s=1.6)
         prog[cond] = float(np.asarray(res.log.events.progress).max())
     assert prog["nominal"] > 0.1 and prog["heavy"] < 0.02, prog
+
+
+def test_box_falls_back_when_support_ends_before_the_balance_angle():
+    """Support must be kept through the pivot: the expert letting go 15 deg before the balance angle
+    (~69 deg) leaves the box lying again; letting go 6 deg after it (its default) flips it."""
+    phys = TASK.sample_physics(jax.random.PRNGKey(3), 2)
+    early = experts.get_expert(TASK, release_margin=math.radians(-15.0))
+    res = experts.run(TASK, "nominal", phys, early)
+    peak = np.degrees(np.asarray(res.log.events.progress).max(1) * 90.0)
+    final = np.degrees(np.asarray(jax.vmap(TASK.flip_angle)(res.final_obs)))
+    assert np.all(peak > 45.0) and np.all(final < 5.0) and not np.asarray(res.success).any(), (peak, final)
+    assert np.asarray(experts.run(TASK, "nominal", phys, experts.get_expert(TASK)).success).all()
 
 
 # ------------------------------------------------------------------ FR3 variant
