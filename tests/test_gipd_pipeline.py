@@ -94,6 +94,24 @@ def test_results_unchanged_by_the_harness_move(run_dir):
     assert json.loads((run_dir / "metrics.json").read_text())["eval"] == golden["metrics"]
 
 
+def test_gipd_trials_log_the_executor_decomposition(run_dir):
+    """The evaluation trials keep the executor's nominal position and interaction direction, so
+    GIPD's commanded position splits into eq. 20's ``p0 + rho n`` (exact until Z can latch the held
+    command), and DP's, never corrected, is its nominal."""
+    import numpy as np
+    from cmpjax.methods.gipd.episodes import Episodes
+    eps = Episodes.load(run_dir / "data" / "eval_gipd_nominal.npz")
+    assert eps.nominal_pos.shape == eps.direction.shape == eps.ref_pos.shape
+    np.testing.assert_allclose(np.linalg.norm(eps.direction, axis=-1), 1.0, atol=1e-4)
+    before_z = np.cumsum(eps.Z > 0.8, axis=1) == 0                  # no Z latch possible yet
+    assert before_z.any()
+    eq20 = eps.nominal_pos + eps.rho[..., None] * eps.direction
+    np.testing.assert_allclose(eps.ref_pos[before_z], eq20[before_z], atol=1e-5)
+    dp = Episodes.load(run_dir / "data" / "eval_dp_nominal.npz")
+    assert not dp.rho.any() and not dp.gate.any()
+    np.testing.assert_allclose(dp.ref_pos, dp.nominal_pos, atol=1e-6)
+
+
 def test_checkpoint_selection(run_dir):
     """Every method's checkpoints (steps 6 and 12) ran the validation worlds; the saved policy is the
     EMA of the best one (ties: the later), read back from the orbax checkpoint itself."""

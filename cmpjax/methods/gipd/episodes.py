@@ -32,7 +32,10 @@ class Episodes:
       reason (E,) int world-failure code (``cmpjax.sim.types``); gate/rho/A/Z (E, T) executor
       diagnostics (zeros if the executor logs none); log_dt s between entries; stride log entries per
       policy step; qpos (E, T, nq) the scene's positions, only from a rollout run with ``log_qpos``
-      (for clips; None otherwise).
+      (for clips; None otherwise); nominal_pos (E, T, 3) m and direction (E, T, 3) the executor's
+      nominal position ``p0`` and interaction direction ``n`` (GIPD and DP: eq. 20, so
+      ``ref_pos - nominal_pos`` is the correction ``rho n``; ACP: its reference pose and compliance
+      axis; None where the executor logs neither, as the demonstrations' expert).
     """
 
     tcp_pos: np.ndarray
@@ -55,6 +58,8 @@ class Episodes:
     log_dt: float
     stride: int
     qpos: np.ndarray | None = None
+    nominal_pos: np.ndarray | None = None
+    direction: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -115,10 +120,11 @@ def from_rollout(result, log_dt: float, stride: int) -> Episodes:
     aux = lg.aux or {}
     zeros = np.zeros((E, T), np.float32)
     get = lambda k: a(aux[k]).astype(np.float32) if k in aux else zeros
+    opt = lambda k: a(aux[k]).astype(np.float32) if k in aux else None
     return Episodes(tcp_pos=a(lg.tcp_pos), tcp_quat=a(lg.tcp_quat), tcp_vel=a(lg.tcp_vel),
                     ref_pos=a(lg.ref.pos), ref_quat=a(lg.ref.quat), ref_K=a(lg.ref.K_pos),
                     wrench=a(lg.wrench), obs=a(lg.policy_obs), events=events, progress=a(ev.progress),
                     success=a(result.success).astype(bool), failed=a(result.failed).astype(bool),
                     reason=a(result.reason).astype(np.int32), gate=get("gate"), rho=get("rho"),
                     A=get("A"), Z=get("Z"), log_dt=float(log_dt), stride=int(stride),
-                    qpos=None if lg.qpos is None else a(lg.qpos))
+                    qpos=None if lg.qpos is None else a(lg.qpos), nominal_pos=opt("p0"), direction=opt("n"))
