@@ -5,8 +5,9 @@
 #   [RESUME=1] [PRESET=default] [ARGS="key=value ..."] \
 #     bash benchmarks/gpu_gipd_seeds.sh TASK OUT "DATA_SEEDS" "TRAIN_SEEDS" [limit_s]
 # e.g. bash benchmarks/gpu_gipd_seeds.sh boxflip $OUT "0 1" "0 1 2 3 4 5" 540
-# Run folders: /tmp/cmpjax_seeds/<task>/d<seed>_t<train_seed>; RESUME=1 continues them (machine
-# still warm). OUT gets pool.md, pool.json, one log per run and each run's tables.md.
+# Run folders: /tmp/cmpjax_seeds/<task>/d<seed>_t<train_seed>; the training seeds after the first
+# of a data seed reuse its data stages (--reuse-data); RESUME=1 continues the runs (machine still
+# warm). OUT gets pool.md, pool.json, one log per run and each run's tables.md.
 set -u
 task=${1:?usage: gpu_gipd_seeds.sh TASK OUT "DATA_SEEDS" "TRAIN_SEEDS" [limit_s]}
 out=${2:?OUT}
@@ -20,14 +21,35 @@ root=/tmp/cmpjax_seeds/$task
 mkdir -p "$root" "$out"
 nvidia-smi -L >> "$out/seeds.log" 2>&1
 t0=$(date +%s)
+limit=${5:-540}
+# The first training seed of a data seed makes its data stages; the others wait for them (the
+# line of stage 5 in its log) and start from them (--reuse-data), within the same time limit.
+data_run() {  # data_run LOG: the run folder once its data stages are done, "" at the limit
+  local waited=0
+  while ! grep -q '^\[stage 5/' "$1" 2>/dev/null; do
+    sleep 5; waited=$((waited + 5)); [ $waited -ge "$limit" ] && return 0
+  done
+  sed -n 's/^\[gipd_[a-z0-9_]*\] preset=[^ ]* run=//p' "$1" | head -1
+}
+run() {  # run DATA_SEED TRAIN_SEED FIRST_TRAIN_SEED
+  local d=$1 t=$2 o=$root/d$1_t$2 how="" t0=$(date +%s)
+  if [ -n "${RESUME:-}" ] && [ -d "$o/gipd_$task" ]; then how="--resume latest"
+  elif [ "$t" != "$3" ]; then
+    src=$(data_run "$out/run_d${d}_t$3.log")
+    [ -z "$src" ] && { echo "no data run of d${d}_t$3 within ${limit} s" >> "$out/run_d${d}_t${t}.log"; return; }
+    how="--reuse-data $src"
+  fi
+  local left=$((limit - ($(date +%s) - t0)))
+  [ $left -lt 30 ] && { echo "only ${left} s left after waiting for the data stages" >> "$out/run_d${d}_t${t}.log"; return; }
+  timeout $left python experiments/gipd_$task.py --config "${PRESET:-default}" --out "$o" $how \
+    seed=$d train_seed=$t backend=mujoco n_threads=1 eval.clips=false ${ARGS:-} >> "$out/run_d${d}_t${t}.log" 2>&1
+}
 dirs=()
 for d in $dseeds; do
+  first=${tseeds%% *}
   for t in $tseeds; do
-    o=$root/d${d}_t${t}
-    if [ -n "${RESUME:-}" ] && [ -d "$o/gipd_$task" ]; then how="--resume latest"; else how=""; fi
-    timeout "${5:-540}" python experiments/gipd_$task.py --config "${PRESET:-default}" --out "$o" $how \
-      seed=$d train_seed=$t backend=mujoco n_threads=1 eval.clips=false ${ARGS:-} >> "$out/run_d${d}_t${t}.log" 2>&1 &
-    dirs+=("$o")
+    run "$d" "$t" "$first" &
+    dirs+=("$root/d${d}_t${t}")
   done
 done
 wait

@@ -31,7 +31,7 @@ def summarise(eps, rho_max: float, frames: int) -> list[dict]:
     ``nominal_pos`` and ``direction`` (see the module docstring)."""
     T = eps.progress.shape[1]
     idx = np.linspace(0, T - 1, frames).astype(int)
-    push = -np.einsum("etk,etk->et", eps.wrench[..., :3], eps.direction)
+    push, at_max = eps.push_along_direction(), eps.at_rho_max(rho_max)
     lead = (eps.nominal_pos - eps.tcp_pos) * 1e3
     corr = (eps.ref_pos - eps.nominal_pos) * 1e3
     r = lambda x, d=1: np.round(np.asarray(x, np.float64), d).tolist()
@@ -39,7 +39,7 @@ def summarise(eps, rho_max: float, frames: int) -> list[dict]:
     for e, outcome in enumerate(eps.failure_reasons()):
         out.append({"outcome": outcome, "peak_progress": round(float(eps.progress[e].max()), 3),
                     "peak_push_N": round(float(push[e].max()), 2),
-                    "at_rho_max_share": round(float((np.abs(eps.rho[e]) > 0.99 * rho_max).mean()), 3),
+                    "at_rho_max_share": round(float(at_max[e]), 3),
                     "t_s": r(idx * eps.log_dt, 2), "progress": r(eps.progress[e, idx], 3),
                     "nominal_minus_tcp_x_mm": r(lead[e, idx, 0]), "nominal_minus_tcp_z_mm": r(lead[e, idx, 2]),
                     "correction_x_mm": r(corr[e, idx, 0]), "correction_z_mm": r(corr[e, idx, 2]),

@@ -199,3 +199,36 @@ def test_a_plan_runs_for_execute_steps_then_the_next_starts_at_its_end(dataset, 
     assert int(states[E].frame) == E + 1
     with pytest.raises(ValueError, match="execute must be in"):
         ex.gipd_policy(_Task(), pol, None, None, ticks, dt, execute=H)
+
+
+def test_executed_targets_keep_the_commanded_component_along_n():
+    """The executed offset (2, 1, -3) mm against n = z: x, y follow the execution, z the command;
+    against n = (1, 0, 0): only x is commanded. Demonstrations (executed = commanded) are unchanged."""
+    from cmpjax.methods.gipd.methods import orthogonal_executed
+    cmd = np.array([[0.5, 0.0, 0.1]] * 2)
+    exe = cmd + np.array([0.002, 0.001, -0.003])
+    n = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(orthogonal_executed(cmd, exe, n),
+                               [[0.502, 0.001, 0.1], [0.5, 0.001, 0.097]], atol=1e-12)
+    np.testing.assert_array_equal(orthogonal_executed(cmd, cmd, n), cmd)
+
+
+def test_rest_start_trains_the_first_window_from_rest(dataset):
+    """``rest_start``: each episode's first window starts at rest (zero pose rates, the target refitted
+    so its velocity starts at 0, by finite differences of the decoded target) and moves on to the
+    label; every other window is the same as without it."""
+    first = np.asarray(dataset.start) == 0
+    assert first.sum() == 4 and float(np.abs(np.asarray(dataset.boundary.pdot)[first]).max()) > 1e-3
+    b_off, X_off = gp.training_targets(CFG, dataset, jax.random.PRNGKey(0))
+    b_on, X_on = gp.training_targets(dataclasses.replace(CFG, rest_start=True), dataset, jax.random.PRNGKey(0))
+    assert float(np.abs(np.asarray(b_on.pdot)[first]).max()) == 0.0 and float(np.abs(np.asarray(b_on.omega)[first]).max()) == 0.0
+    np.testing.assert_array_equal(np.asarray(X_on)[~first], np.asarray(X_off)[~first])
+    fine = jnp.arange(0.0, 0.011, 0.001, dtype=jnp.float32)
+    theta = gip.fit(gip.unvectorize(X_on, b_on), b_on, jnp.asarray(CFG.times, jnp.float32), CFG.gip)
+    p = np.asarray(gip.decode(theta, b_on, fine, CFG.gip).p)[first]
+    v0 = np.linalg.norm(p[:, 1] - p[:, 0], axis=-1) / 1e-3
+    v_label = np.linalg.norm(np.asarray(dataset.boundary.pdot)[first], axis=-1)
+    assert np.all(v0 < 0.05 * v_label)
+    label = gip.unvectorize(dataset.X0, dataset.boundary)
+    end = np.linalg.norm(np.asarray(gip.unvectorize(X_on, b_on).p - label.p)[first, -1], axis=-1)
+    assert np.all(end < 2e-3)

@@ -58,6 +58,11 @@ class PolicyConfig:
     boundary_noise: tuple[float, ...] = (0.005, 0.05, 0.5, 0.35)   # training-boundary perturbation std: m, rad, log K, rad
     boundary_noise_prob: float = 0.0   # share of training windows with a perturbed boundary (0: none; see policy.py)
     loss_weights: Literal["balanced", "unit"] = "balanced"   # eq. 16: each term over its label scale, or all 1
+    # GIPD's position targets of a curriculum rollout: the replayed demonstration's ("commanded"), or
+    # the executed TCP orthogonal to the labelled n with the commanded component along n ("executed":
+    # the compliance's slides kept, the force-making lead along n untouched; methods.orthogonal_executed)
+    gip_targets: Literal["commanded", "executed"] = "commanded"
+    rest_start: bool = False      # GIPD and DP: an episode's first training window starts at rest, as at inference (policy.py)
 
     @property
     def executed(self) -> int:

@@ -76,6 +76,17 @@ class Episodes:
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return Episodes(**{k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in kw.items()})
 
+    def push_along_direction(self) -> np.ndarray:
+        """``(E, T)`` N: the sensed reaction against the executor's direction, ``-wrench . n``
+        (eq. 21's projected force before its clip at 0). Needs ``direction`` (GIPD, DP, ACP trials)."""
+        if self.direction is None:
+            raise ValueError("these episodes log no executor direction (Episodes.direction is None)")
+        return -np.einsum("etk,etk->et", self.wrench[..., :3], self.direction)
+
+    def at_rho_max(self, rho_max: float) -> np.ndarray:
+        """``(E,)``: the share of each episode the correction ``|rho|`` sits at ``rho_max`` m (within 1%)."""
+        return (np.abs(self.rho) > 0.99 * float(rho_max)).mean(1)
+
     def failure_reasons(self) -> list[str]:
         """Per-episode outcome: ``success``, the world failure (``nan``, ...), else the first
         persistent event (``contact_lost``, ``stall``, ``slip``, ``jam``), else ``timeout``."""

@@ -71,9 +71,22 @@ def _pad_end(x, H):
     return np.concatenate([x, np.repeat(x[-1:], H - 1, axis=0)], 0)
 
 
+def orthogonal_executed(p_cmd: np.ndarray, p_exec: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``(T, 3)`` m: the executed positions ``p_exec`` orthogonal to the unit directions ``n (T, 3)``,
+    with the commanded ``p_cmd``'s component along ``n``: ``p_cmd + (I - n n^T)(p_exec - p_cmd)``.
+
+    GIPD's targets for a curriculum rollout with ``policy.gip_targets="executed"``: what the rollout
+    did in the orthogonal subspace (e.g. a brick sliding off a chamfer onto its post), while along n,
+    where the executor corrects and the reference leads the TCP to make the contact force, the
+    nominal stays the commanded one."""
+    d = p_exec - p_cmd
+    return p_cmd + d - np.sum(d * n, -1, keepdims=True) * n
+
+
 def dataset(ctx, kind: str):
     """GIPDataset of the curriculum trajectories: ``kind="gip"`` targets the nominal GIP (pose +
-    labelled stiffness in units of ``policy.k_ref`` and direction), ``"dp"`` the executed TCP pose
+    labelled stiffness in units of ``policy.k_ref`` and direction; a curriculum rollout's position
+    per ``policy.gip_targets``: :func:`orthogonal_executed`), ``"dp"`` the executed TCP pose
     chunks. Returns ``(dataset, GIPConfig)``."""
     demos, lab = ctx.demos, ctx.labels
     sources, executed = _training_episodes(ctx)
@@ -86,6 +99,10 @@ def dataset(ctx, kind: str):
         fs = lambda x: _pad_end(demos.frames(x)[src], H)
         if kind == "gip":
             p, q, K, n = fs(demos.tcp_pos), fs(demos.tcp_quat), fs(lab["K"]) / pc.k_ref, fs(lab["n"])
+            if pc.gip_targets == "executed":
+                pe = f(eps.tcp_pos)
+                m = min(len(p), len(pe))
+                p = np.concatenate([orthogonal_executed(p[:m], pe[:m], n[:m]), p[m:]])
             nu, gamma = fs(lab["nu"]), fs(lab["gamma"])
         else:
             p, q = f(eps.tcp_pos), f(eps.tcp_quat)
@@ -119,7 +136,8 @@ class DiffusionMethod:
                                     obs_embed_dim=p.obs_embed, cond_rates=p.cond_rates, k_ref=p.k_ref,
                                     cond_boundary=p.cond_boundary, boundary_noise=tuple(p.boundary_noise),
                                     boundary_noise_prob=p.boundary_noise_prob, chain_rates=p.chain_rates,
-                                    prediction="sample" if self.head == "gip" else ctx.cfg.dp.prediction)
+                                    prediction="sample" if self.head == "gip" else ctx.cfg.dp.prediction,
+                                    rest_start=p.rest_start)
 
     def _loss_weights(self, ctx, train_ds: gdata.GIPDataset) -> LossWeights:
         """Eq. 16's weights: each term over its label scale on the train split (``policy.loss_weights``)."""

@@ -95,6 +95,10 @@ class PolicyConfig:
         (``"pose"``: none, so training boundaries carry ``Kdot = ndot = 0`` too; ``"all"``).
       prediction: trajectory head only: the network predicts the clean ``"sample"`` or the noise
         ``"epsilon"`` (Diffusion Policy's target).
+      rest_start: an episode's first window trains from a boundary at rest (``pdot = omega = 0``,
+        its target refitted from there), as every episode starts at inference
+        (:func:`cmpjax.methods.gipd.execution.initial_boundary`); off: the rates of the
+        demonstration's first policy step (the demonstrator already moving).
     """
 
     obs_dim: int
@@ -120,6 +124,7 @@ class PolicyConfig:
     boundary_noise_prob: float = 0.0
     chain_rates: str = "pose"
     prediction: str = "sample"
+    rest_start: bool = False
 
     def __post_init__(self):
         if self.head not in HEADS:
@@ -232,6 +237,12 @@ def chain_boundary(b: gip.GIPBoundary, rates: str) -> gip.GIPBoundary:
     return b.replace(Kdot=jnp.zeros_like(b.Kdot), ndot=jnp.zeros_like(b.ndot))
 
 
+def rest_boundary(b: gip.GIPBoundary, first) -> gip.GIPBoundary:
+    """``b (M,)`` with zero pose rates (``pdot``, ``omega``) where ``first (M,)`` (bool) is True."""
+    still = lambda x: jnp.where(first[:, None], jnp.zeros_like(x), x)
+    return b.replace(pdot=still(b.pdot), omega=still(b.omega))
+
+
 def perturb_boundary(key, b: gip.GIPBoundary, noise, prob) -> gip.GIPBoundary:
     """Training-boundary augmentation: with probability ``prob`` per example, ``p + s_p e``,
     ``Exp_q(s_r e)``, ``L expm(s_K S) L^T`` (``K = L L^T``, ``S`` symmetric with unit-variance
@@ -313,13 +324,16 @@ def init_policy(key, config: PolicyConfig, stats: gdata.Stats) -> Policy:
 
 def training_targets(config: PolicyConfig, batch: gdata.GIPDataset, key):
     """``(boundary, X0 (M, H, 15))`` a minibatch trains on: each boundary with the chain's rates
-    (:func:`chain_boundary`), perturbed with probability ``config.boundary_noise_prob``
+    (:func:`chain_boundary`), at rest in an episode's first window with ``config.rest_start``
+    (:func:`rest_boundary`), perturbed with probability ``config.boundary_noise_prob``
     (:func:`perturb_boundary`), and the target refitted from it (GIP head: the least-squares GIP from
     that boundary to the labelled horizon, :func:`gip.fit`, so it starts exactly there; DP head: the
     same chunk in the new boundary's coordinates). Positions absolute."""
     b0 = batch.boundary
     label = gip.unvectorize(batch.X0, b0)
     b = chain_boundary(b0.replace(t=jnp.zeros((), b0.p.dtype)), config.chain_rates)   # horizons start at 0
+    if config.rest_start:
+        b = rest_boundary(b, batch.start == 0)
     if config.boundary_noise_prob > 0:
         b = perturb_boundary(key, b, config.boundary_noise, config.boundary_noise_prob)
     if config.head == "trajectory":
