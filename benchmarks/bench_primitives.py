@@ -223,11 +223,15 @@ def bench_prodmp_decode(cfg: prodmp.ProDMPConfig, batches, horizons, reps, D=15)
                 import torch
                 tt = torch.as_tensor(times_np, dtype=torch.float32).expand(B, T)
                 params = torch.as_tensor(th.reshape(B, D * N))
-                kw = dict(times=tt, params=params, bc_time=tt[:, 0], bc_pos=torch.as_tensor(yb),
-                          bc_vel=torch.as_tensor(ydb))
+                kw = dict(times=tt, params=params, init_time=tt[:, 0], init_pos=torch.as_tensor(yb),
+                          init_vel=torch.as_tensor(ydb))
                 with torch.no_grad():
                     pt = peer_threads(lambda: mp.get_traj_pos(**kw), "torch", reps=max(1, reps // 3))
+                    # same ODE check: with zero weights and goal only the boundary terms remain
+                    zero = mp.get_traj_pos(**dict(kw, params=torch.zeros_like(params))).numpy()
+                zero_jax = np.asarray(dec(jnp.zeros_like(jin[0]), *jin[1:], jnp.asarray(times_np, jnp.float32)))
                 row.update(mp_pytorch_s=pt["s"], mp_pytorch_threads=pt["threads"],
+                           max_abs_diff_boundary_response_vs_mp_pytorch=float(np.max(np.abs(zero - zero_jax))),
                            mp_pytorch_s_1thread=pt["s_1thread"], mp_pytorch_s_default=pt["s_default"],
                            speedup_vs_mp_pytorch=pt["s"] / t_jax)
             rows.append(row)
