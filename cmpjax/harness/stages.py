@@ -86,7 +86,7 @@ class StageRunner:
         try:
             result = to_jsonable(fn())
         finally:
-            compile_cache.release()     # a long run must not accumulate every stage's programs
+            compile_cache.release_if_crowded()    # a long run must not accumulate every stage's programs
         missing = [o for o in outputs if not os.path.exists(os.path.join(self.run_dir, o))]
         if missing:
             raise RunError(f"stage {name!r} finished without writing its outputs {missing}")

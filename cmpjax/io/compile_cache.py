@@ -100,6 +100,36 @@ def map_count() -> int | None:
         return None
 
 
+def max_map_count() -> int:
+    """The kernel's limit on a process's memory mappings (``vm.max_map_count``; 65530 where unread)."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+RELEASE_FRACTION = 0.25   # release_if_crowded's threshold, as a fraction of vm.max_map_count
+
+
+def release_if_crowded(fraction: float | None = None) -> bool:
+    """:func:`release` once this process holds more than ``fraction`` of ``vm.max_map_count``
+    mappings (always where they cannot be counted; ``fraction`` defaults to ``RELEASE_FRACTION``);
+    returns whether it released.
+
+    The stage runner calls it after every stage. Releasing after each one unconditionally made a
+    small run reload every program from the persistent cache in each later stage; one stage adds
+    at most about 14,000 mappings (the uMPC-ART classifier grid search), so a threshold of a
+    quarter of the default 65,530 keeps a process well below the limit.
+    """
+    n = map_count()
+    fraction = RELEASE_FRACTION if fraction is None else fraction
+    if n is not None and n <= fraction * max_map_count():
+        return False
+    release()
+    return True
+
+
 def release() -> None:
     """Drop the compiled programs this process holds in memory (``jax.clear_caches``).
 
