@@ -103,6 +103,7 @@ def test_tour_notebook_runs(run_dir, run_tour):
     assert "DQ-CMP at k_w = 50: success:" in text
 
 
+@pytest.mark.slow     # re-simulates a trial (about 40 s); replay's default check is GIPD's (test_gipd_pipeline.py)
 def test_replay_reproduces_a_logged_trial(run_dir):
     """``python -m cmpjax replay`` on a DQ-CMP run: DQ-DMP's trial 0 (k_w = 50, a failure) re-simulated
     alone gives the logged TCP path and outcome, a plot and (with OpenGL) a clip."""

@@ -165,6 +165,7 @@ def test_resume_refuses_changed_config(run_dir):
         experiment.main("boxflip", ["--resume", str(run_dir), "seed=5"])
 
 
+@pytest.mark.slow     # a second training and evaluation run (about 50 s of the suite on 2 cores)
 def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
     """A DP-only run on the same data (--reuse-data, eval.methods=[dp]) trains the same weights and
     scores the same evaluation cells as the all-methods run; merged with that run's GIPD+ACP half,
