@@ -79,7 +79,7 @@ def main(argv=None) -> dict:
                       tcp_p=ds.tcp_p, tcp_q=ds.tcp_q)
         pred, target = np.asarray(traj.p), np.asarray(ds.X0[..., :3])
         pred_q, target_q = np.asarray(traj.q), np.asarray(gip.unvectorize(ds.X0, ds.boundary).q)
-        held_out = np.isin(np.asarray(ds.episode), np.asarray(gdata.split(ds, 0.2, ctx.split_seed)[1].episode))
+        held_out = np.isin(np.asarray(ds.episode), np.asarray(gdata.split(ds, gdata.VAL_FRACTION, ctx.split_seed)[1].episode))
         first = np.asarray(ds.start) == 0
         rows = {f"{split}_{subset}": {"windows": int(sel.sum()),
                                       **position_errors(pred[sel], target[sel], steps, pred_q[sel], target_q[sel])}

@@ -109,6 +109,15 @@ def tiny_run(tmp_path_factory, experiment, args) -> Path:
     return Path(cli.main(experiment, ["--out", str(tmp_path_factory.mktemp("runs")), *args]))
 
 
+def load_script(folder: str, name: str):
+    """Import ``<repo>/<folder>/<name>.py`` (``experiments/``, ``benchmarks/``: not packages) as a module."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / folder / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 # Files with the longest runs (module fixtures that train or simulate), scheduled first so the two
 # pytest-xdist workers (--dist loadfile) are not left with one long file at the end.
 _LONG_FILES_FIRST = ("test_gipd_pipeline.py", "test_dq_cmp_pipeline.py", "test_dq_cmp_foam.py", "test_sweep.py",

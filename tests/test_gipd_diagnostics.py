@@ -1,23 +1,12 @@
 """The GIPD diagnostics in benchmarks/ (measure_gipd_correction, choose_gipd_executor,
 measure_lego_alignment, measure_gipd_position_error) against hand-built episodes whose answers
 are known by construction."""
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from cmpjax.methods.gipd.episodes import Episodes
 from cmpjax.sim.tasks import lego
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _module(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import load_script
 
 
 def _episodes(E=1, T=10, obs_dim=2, **over):
@@ -45,7 +34,7 @@ def _correction_episode():
 
 
 def test_summary_splits_the_command_into_nominal_and_correction():
-    s = _module("measure_gipd_correction").summarise(_correction_episode(), 0.03, frames=2)[0]
+    s = load_script("benchmarks", "measure_gipd_correction").summarise(_correction_episode(), 0.03, frames=2)[0]
     assert s["outcome"] == "timeout" and s["peak_progress"] == 0.5
     assert s["peak_push_N"] == 4.0 and s["at_rho_max_share"] == 0.5
     assert s["t_s"] == [0.0, 0.18]
@@ -55,7 +44,7 @@ def test_summary_splits_the_command_into_nominal_and_correction():
 
 
 def test_executor_candidate_summary():
-    s = _module("choose_gipd_executor").candidate_summary(_correction_episode(), 0.03)
+    s = load_script("benchmarks", "choose_gipd_executor").candidate_summary(_correction_episode(), 0.03)
     assert s == {"successes": 0, "n": 1, "outcomes": {"timeout": 1}, "median_peak_push_N": 4.0,
                  "median_at_rho_max_share": 0.5}
     with pytest.raises(ValueError, match="direction"):
@@ -65,7 +54,7 @@ def test_executor_candidate_summary():
 def test_lego_alignment_at_the_post_top():
     """Two bricks lowered straight down onto the post (at x = 0.5 m): 0.5 mm off (inside the
     chamfer; it goes on to the seat) and 3 mm off in y (it lands on the post top and stays)."""
-    mod = _module("measure_lego_alignment")
+    mod = load_script("benchmarks", "measure_lego_alignment")
     d = lego.CAP_T + lego.CAVITY_DEPTH
     q_down = np.array([0.0, 1.0, 0.0, 0.0], np.float32)         # 180 deg about x: the tool's z points down
     tcp = np.array([[0.1, 0.2, 0.3]], np.float32)
@@ -91,7 +80,7 @@ def test_lego_alignment_at_the_post_top():
 
 def test_position_errors_split_lateral_from_vertical():
     """Plans off their targets by (3, 4, 0) mm laterally and 2 mm down: lateral 5 mm, vertical 2 mm."""
-    mod = _module("measure_gipd_position_error")
+    mod = load_script("benchmarks", "measure_gipd_position_error")
     target = np.zeros((4, 16, 3), np.float32)
     pred = target.copy()
     pred[:, 8] = [0.003, 0.004, -0.002]
@@ -105,7 +94,7 @@ def test_position_errors_split_lateral_from_vertical():
 
 def test_position_errors_measure_the_rotation_angle():
     """A plan yawed 10 degrees off its target at step 8 (and q ~ -q elsewhere: the same rotation)."""
-    mod = _module("measure_gipd_position_error")
+    mod = load_script("benchmarks", "measure_gipd_position_error")
     target_q = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (2, 16, 4)).copy()
     pred_q = -target_q
     h = np.radians(10.0) / 2

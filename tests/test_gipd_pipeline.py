@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cmpjax.methods.gipd import experiment
+from conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["demos.n=3", "eval.nominal_trials=2",
@@ -25,15 +26,6 @@ TINY = ["demos.n=3", "eval.nominal_trials=2",
 # The module's run keeps the default mujoco worker processes; later runs use the thread pool
 # (bit-for-bit the same, see test_sim_backends) and skip the ~0.5 s worker start per backend.
 BASE, TINY = TINY, [*TINY, "parallel=thread"]
-
-
-def _script(name):
-    """Import ``experiments/<name>.py`` (not a package) as a module."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +127,7 @@ def test_checkpoint_selection(run_dir):
 def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
     """experiments/gipd_checkpoints.py re-evaluates every checkpoint on the run's evaluation worlds;
     the selected checkpoint reproduces the run's own Table III cell exactly (same worlds, keys)."""
-    mod = _script("gipd_checkpoints")
+    mod = load_script("experiments", "gipd_checkpoints")
     out = mod.main([str(run_dir), "--methods", "gipd", "--challenging", "0"])
     m = json.loads((run_dir / "metrics.json").read_text())
     rows = out["methods"]["gipd"]
@@ -191,7 +183,7 @@ def test_per_method_runs_merge_into_the_full_comparison(run_dir, tmp_path):
     for sec in (m["train"], m["select"], m["eval"]["nominal"], m["eval"]["challenging"]):
         sec.pop("dp")
     (half / "metrics.json").write_text(json.dumps(m))
-    out = Path(_script("gipd_merge").main([str(dp), str(half), "--out", str(tmp_path / "merged")]))
+    out = Path(load_script("experiments", "gipd_merge").main([str(dp), str(half), "--out", str(tmp_path / "merged")]))
     merged = json.loads((out / "metrics.json").read_text())
     assert merged["eval"] == full["eval"] and merged["select"] == full["select"]
     assert list(merged["eval"]["nominal"]) == ["gipd", "acp", "dp"]

@@ -1,15 +1,12 @@
 """experiments/gipd_pool.py: success pooled over runs that differ only in their seeds."""
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
 from cmpjax.eval.metrics import wilson_interval
 from cmpjax.harness import config as hconfig
 from cmpjax.methods.gipd.config import GIPDConfig
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_script
 
 
 def _run(tmp_path, name, cells, **changes):
@@ -23,9 +20,7 @@ def _run(tmp_path, name, cells, **changes):
 
 
 def test_pool_sums_counts_and_measures_the_spread(tmp_path):
-    spec = importlib.util.spec_from_file_location("gipd_pool", ROOT / "experiments" / "gipd_pool.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("experiments", "gipd_pool")
     a = _run(tmp_path, "a", {"nominal": {"gipd": (18, 20), "dp": (5, 20)}}, seed=0, train_seed=0)
     b = _run(tmp_path, "b", {"nominal": {"gipd": (6, 20), "dp": (7, 20)}}, seed=0, train_seed=1)
     c = _run(tmp_path, "c", {"nominal": {"gipd": (12, 20), "dp": (6, 20)}}, seed=1, train_seed=1)

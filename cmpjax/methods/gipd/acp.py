@@ -115,7 +115,7 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> d
             ep_l.append(e)
     hist, buf = np.stack(hist_l).astype(np.float32), np.stack(buf_l).astype(np.float32)
     act, ep = np.stack(act_l).astype(np.float32), np.asarray(ep_l)
-    val_ep = np.isin(ep, np.nonzero(emetrics.episode_split(demos.n, 0.2, ctx.split_seed))[0])
+    val_ep = np.isin(ep, np.nonzero(emetrics.episode_split(demos.n, gdata.VAL_FRACTION, ctx.split_seed))[0])
     tr_i = ~val_ep
     scaler = spectral.fit_minmax(wrench_features(jnp.asarray(buf[tr_i])))
     model = ACPModel(variables={}, obs_norm=gdata.fit_normalizer(hist[tr_i], 1),

@@ -136,7 +136,10 @@ def take(ds, idx):
     return jax.tree_util.tree_map(lambda x: x[idx], ds)
 
 
-def split(ds: GIPDataset, val_fraction: float = 0.2, seed: int = 0) -> tuple[GIPDataset, GIPDataset]:
+VAL_FRACTION = 0.2   # share of the episodes every method validates on (checkpoint losses, held-out errors)
+
+
+def split(ds: GIPDataset, val_fraction: float = VAL_FRACTION, seed: int = 0) -> tuple[GIPDataset, GIPDataset]:
     """Episode-grouped train/validation split: whole episodes go to one side (no neighbouring frames leak)."""
     ep = np.asarray(ds.episode)
     n_ep = int(ep.max()) + 1

@@ -152,7 +152,7 @@ class DiffusionMethod:
         init and minibatch seeds (same data and split), saved under :func:`restart_tag`."""
         tag = restart_tag(self.name, restart)
         ds, cfg_gip = dataset(ctx, "gip" if self.head == "gip" else "dp")
-        train_ds, val_ds = gdata.split(ds, 0.2, ctx.split_seed)
+        train_ds, val_ds = gdata.split(ds, gdata.VAL_FRACTION, ctx.split_seed)
         pcfg = self._policy_config(ctx, int(ds.obs.shape[-1]), cfg_gip)
         stats = gpolicy.training_stats(pcfg, train_ds, ctx.key_for("stats-" + tag, train=True))
         pol = gpolicy.init_policy(ctx.key_for("init-" + tag, train=True), pcfg, stats)
