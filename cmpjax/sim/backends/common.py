@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from cmpjax.geometry import quaternion
+from cmpjax.sim.backends.mujoco_obs import add_pair_sensors, geoms_of
 from cmpjax.sim.robots import RobotInfo
 from cmpjax.control.robot_state import RobotState
 from cmpjax.sim.types import SensorSpec, SimObs
@@ -33,6 +34,8 @@ class Scene:
       model: compiled ``mujoco.MjModel`` (nominal parameters).
       robots: RobotInfo per arm (``Task.robot_infos``).  sensors: SensorSpec.
       control_dt: control period [s];  substeps: physics steps per control tick.
+      sensed_model: ``model`` plus one contact sensor per ``sensors.contact_pairs`` entry
+        (``mujoco_obs.add_pair_sensors``; same physics), the model the ``mujoco`` backend steps.
     """
 
     model: mujoco.MjModel
@@ -40,6 +43,7 @@ class Scene:
     sensors: SensorSpec
     control_dt: float
     substeps: int
+    sensed_model: mujoco.MjModel | None = None
 
     @property
     def index(self) -> "SceneIndex":
@@ -47,14 +51,18 @@ class Scene:
 
 
 def scene_from_task(task, condition: str = "nominal") -> Scene:
-    """Compile ``task.build_spec(condition)`` and check its timestep against the task rates."""
-    model = task.build_spec(condition).compile()
+    """Compile ``task.build_spec(condition)`` (and again with the contact-pair sensors) and check
+    its timestep against the task rates."""
+    spec = task.build_spec(condition)
+    model = spec.compile()
+    add_pair_sensors(spec, model, task.sensors.contact_pairs)
+    sensed = spec.compile()
     expect = task.control_dt / task.physics_substeps
     if abs(model.opt.timestep - expect) > 1e-9:
         raise ValueError(f"task {task.name!r}: option.timestep {model.opt.timestep} != control_dt / "
                          f"physics_substeps = {expect}")
     return Scene(model=model, robots=tuple(task.robot_infos), sensors=task.sensors, control_dt=float(task.control_dt),
-                 substeps=int(task.physics_substeps))
+                 substeps=int(task.physics_substeps), sensed_model=sensed)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -88,16 +96,6 @@ def _id(model, obj, name, what):
     return i
 
 
-def _geoms_of(model, name) -> list[int]:
-    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
-    if g >= 0:
-        return [g]
-    b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-    if b < 0:
-        raise ValueError(f"contact pair entry {name!r} is neither a geom nor a body")
-    return [int(i) for i in np.nonzero(model.geom_bodyid == b)[0]]
-
-
 def scene_index(model: mujoco.MjModel, robots: tuple[RobotInfo, ...], sensors: SensorSpec) -> SceneIndex:
     """Resolve names in ``robots`` (one RobotInfo per arm) and ``sensors`` to indices; raises
     ValueError on unknown names, on arms of different joint counts and on a joint two arms share."""
@@ -120,8 +118,8 @@ def scene_index(model: mujoco.MjModel, robots: tuple[RobotInfo, ...], sensors: S
     ng = model.ngeom
     W = np.zeros((ng * ng, len(sensors.contact_pairs)), np.float64)
     for k, (a, b) in enumerate(sensors.contact_pairs):
-        for ga in _geoms_of(model, a):
-            for gb in _geoms_of(model, b):
+        for ga in geoms_of(model, a)[1]:
+            for gb in geoms_of(model, b)[1]:
                 W[ga * ng + gb, k] = 1.0
                 W[gb * ng + ga, k] = 1.0
     i32 = lambda x: np.asarray(x, np.int32).reshape(-1)

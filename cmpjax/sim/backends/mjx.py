@@ -27,7 +27,7 @@ from mujoco import mjx
 from mujoco.mjx._src import scan as mjx_scan
 
 from cmpjax.sim.backends.common import Scene, build_obs
-from cmpjax.sim.backends.mujoco_worlds import normal_force_rows
+from cmpjax.sim.backends.mujoco_obs import normal_force_rows
 from cmpjax.sim.sharding import constrain_worlds
 from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, REASON_OK, PhysicsParams, SimObs, WorldStatus
 

@@ -16,8 +16,9 @@ Parallelism (``parallel=``):
       ``reset`` can be stepped.
   ``"rollout"``: ``mujoco.rollout`` on a persistent pool of ``n_threads`` C threads (GIL released)
       steps every live world's ``substeps`` of the tick in one call (one MjModel per world when
-      per-world model fields differ), then this thread runs ``mj_forward`` at each world's new
-      state and copies its raw observation out (``mujoco_worlds.observe_worlds``). Not bit-for-bit
+      per-world model fields differ), then ``n_threads`` Python threads, each on its share of the
+      worlds, run ``mj_forward`` at each world's new state (GIL released) and copy its
+      observation out (``mujoco_worlds.observe_worlds``). Not bit-for-bit
       the other modes: ``mujoco.rollout`` returns no end-of-tick warm start, so each world's
       solver is warm-started with the solved ``qacc`` of the observation pass instead (results
       agree to solver tolerance). A world that MuJoCo reset mid-tick (its time did not advance)
@@ -26,6 +27,11 @@ Parallelism (``parallel=``):
 Health: a world whose step made MuJoCo reset it (bad qpos/qvel/qacc: non-finite or > 1e10),
 whose velocity exceeds ``max_qvel`` or whose command is non-finite is marked failed with a reason
 and frozen (state and observation keep their last good values); the others go on.
+
+Observations: the backend steps ``Scene.sensed_model``, the scene with one contact sensor per
+tracked contact pair (same physics), and each world's copy-out after ``mj_forward`` is a few
+memory copies of its MjData into a span row; the raw observation of a whole slice is then gathered
+from the rows in numpy (``mujoco_obs``).
 
 Per-world model fields (``PhysicsParams.model``) are written as-is into the worker's model before
 the world's step; derived constants (``body_invweight0``, ``body_subtreemass``...) are not
@@ -54,7 +60,7 @@ import mujoco.rollout
 import numpy as np
 
 import cmpjax
-from cmpjax.sim.backends import mujoco_worlds as mw
+from cmpjax.sim.backends import mujoco_obs as mo, mujoco_worlds as mw
 from cmpjax.sim.backends.common import Scene, build_obs
 from cmpjax.sim.types import REASON_DIVERGED, REASON_NAN, PhysicsParams, SimObs, WorldStatus
 
@@ -70,7 +76,7 @@ class CPUWorlds:
     """Mutable batch of B C-engine worlds (numpy views into one buffer). ``step_control`` updates
     it in place."""
 
-    views: dict          # mujoco_worlds.buffer_views: flat, act, qacc_warmstart, ctrl, qfrc, failed, reason, varying/*
+    views: dict          # mujoco_worlds.buffer_views: flat, span, act, qacc_warmstart, ctrl, qfrc, failed, reason, varying/*
     raw: dict            # raw observation buffers: views into ``views["flat"]``
     layout: tuple        # ((name, column offset, shape), ...) of the raw buffers in ``flat``
     generation: int      # which reset of its backend made it
@@ -114,16 +120,19 @@ class MujocoBackend:
                  parallel: str = "thread"):
         if parallel not in PARALLEL:
             raise ValueError(f"parallel must be one of {PARALLEL}, got {parallel!r}")
+        if scene.sensed_model is None:
+            raise ValueError("the mujoco backend needs Scene.sensed_model (the model with its contact-pair "
+                             "sensors): build the Scene with backends.common.scene_from_task")
         self.scene = scene
-        self.model = scene.model
+        self.model = scene.sensed_model
         self.index = scene.index
         self.substeps = scene.substeps
         self.max_qvel = float(max_qvel)
         self.n_threads = max(1, int(n_threads or os.environ.get(THREADS_ENV) or os.cpu_count() or 1))
         self.parallel = parallel if (self.n_threads > 1 or parallel == "rollout") else "thread"
         idx = self.index
-        self._loop = mw.LoopIndex(tcp_sites=tuple(int(i) for i in idx.tcp_sites), body_ids=idx.body_ids, body_root=idx.body_root,
-                                  pair_weight=idx.pair_weight,
+        plan = mo.obs_plan(self.model, idx.tcp_sites, idx.body_ids, idx.body_root, idx.npair)
+        self._loop = mw.LoopIndex(plan=plan, pair_weight=idx.pair_weight,
                                   elliptic=self.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC,
                                   max_qvel=self.max_qvel)
         self._layout, self._width = mw.raw_layout(mw.raw_shapes(self.model, len(idx.body_ids), idx.npair, idx.n_arms))
@@ -135,9 +144,10 @@ class MujocoBackend:
             if mujoco.mj_stateSize(m, _FULLPHYSICS) != 1 + m.nq + m.nv + m.na:
                 raise ValueError("parallel='rollout' needs a scene without actuator history or plugin state")
             self._rmodel = copy.deepcopy(m)     # uniform overrides go here; per-world copies of it
-            self._rdatas = [mujoco.MjData(m) for _ in range(self.n_threads)]
-            self._rdata = mujoco.MjData(m)      # the observation pass
+            self._rdatas = [mujoco.MjData(m) for _ in range(self.n_threads)]   # also the observation pass's
             self._roll = mujoco.rollout.Rollout(nthread=self.n_threads if self.n_threads > 1 else 0)
+            if self.n_threads > 1:
+                self._pool = concurrent.futures.ThreadPoolExecutor(self.n_threads)
         elif self.parallel == "process":
             self._procs = _WorkerProcesses(self.model, self._loop, self.n_threads)
         else:
@@ -171,7 +181,7 @@ class MujocoBackend:
                 varying[name] = val
         restore, self._touched = self._touched, tuple(physics.model)
         layout = self._layout
-        spec = mw.buffer_spec(m, self._width, varying)
+        spec = mw.buffer_spec(m, self._width, self._loop.plan.width, varying)
         self._generation += 1
         models = None
         if self._procs is not None:
@@ -303,7 +313,14 @@ class MujocoBackend:
             raw["qpos"][live] = last[:, 1:1 + nq]
             raw["qvel"][live] = last[:, 1 + nq:1 + nq + nv]
             views["act"][live] = last[:, 1 + nq + nv:]
-        mw.observe_worlds(models, self._rdata, views, raw, live.tolist(), nsteps > 0, self._loop)
+        # The observation pass on the same threads: mj_forward releases the GIL, the copy-out is short.
+        chunks = [c for c in np.array_split(live, self.n_threads) if c.size]
+        run = lambda k: mw.observe_worlds(models, self._rdatas[k], views, raw, chunks[k], nsteps > 0, self._loop)
+        if self._pool is None or len(chunks) < 2:
+            for k in range(len(chunks)):
+                run(k)
+        else:
+            list(self._pool.map(run, range(len(chunks))))
 
 
 def _bounds(B: int, n: int) -> list:

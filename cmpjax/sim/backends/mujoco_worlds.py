@@ -6,16 +6,18 @@ file for the worker processes), cut into typed ``(B, ...)`` views by ``buffer_vi
   flat (B, F) float64   every raw observation buffer side by side (see ``backends.common``), sent
                         to JAX as one array; ``raw_views`` cuts it into time, qpos, qvel, jac, M,
                         frc, tcp_pos, tcp_mat, xpos, xquat, cvel, com_root, contact_force
+  span (B, S) float64   each world's copy of the MjData memory the observation reads (``mujoco_obs``)
   act (B, na), qacc_warmstart (B, nv)   the rest of each world's state
   ctrl (B, nu), qfrc (B, nv)            this tick's commands
   failed (B,) bool, reason (B,) int32   health
   varying/<field> (B, ...)              per-world model fields that differ between worlds
 
 ``step_worlds`` swaps world i's state into one ``(MjModel, MjData)`` pair, steps it, runs
-``mj_forward`` at the new state and copies the raw observation out: bit-for-bit what one MjData
-per world gives (the warm start is carried). ``observe_worlds`` is the same ``mj_forward`` +
-copy-out alone, for ``parallel="rollout"`` after ``mujoco.rollout`` stepped the worlds (both share
-``write_obs``). ``worker_main`` is the loop of one worker process (started by
+``mj_forward`` at the new state and copies its span row out (``mujoco_obs.copy_world``), then fills
+the raw observation of its whole slice from the span rows (``mujoco_obs.fill_raw``): the state is
+bit-for-bit what one MjData per world gives (the warm start is carried). ``observe_worlds`` is the
+same ``mj_forward`` + copy-out alone, for ``parallel="rollout"`` after ``mujoco.rollout`` stepped
+the worlds. ``worker_main`` is the loop of one worker process (started by
 ``mujoco._WorkerProcesses``).
 """
 from __future__ import annotations
@@ -30,29 +32,18 @@ import traceback
 import mujoco
 import numpy as np
 
+from cmpjax.sim.backends.mujoco_obs import FRC, ObsPlan, copy_world, fill_raw
 from cmpjax.sim.reasons import REASON_DIVERGED, REASON_NAN
-
-FRC = ("qfrc_bias", "qfrc_gravcomp", "qfrc_smooth", "qfrc_constraint", "qfrc_passive", "qfrc_actuator")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class LoopIndex:
     """Static scene facts the step loop needs (picklable, sent once to each worker process)."""
 
-    tcp_sites: tuple          # (A,) TCP site ids, one per arm
-    body_ids: np.ndarray      # (nbt,) tracked bodies
-    body_root: np.ndarray     # (nbt,) their root bodies
+    plan: ObsPlan             # where the observation lies in a world's span row (``mujoco_obs``)
     pair_weight: np.ndarray   # (ngeom * ngeom, npair)
     elliptic: bool            # elliptic friction cones (one normal-force efc row per contact)
     max_qvel: float           # divergence bound on |qvel| [m/s, rad/s]
-
-
-def normal_force_rows(cone_elliptic: bool, dim) -> np.ndarray:
-    """Number of efc rows whose forces sum to the contact normal force: 1 (elliptic, condim 1)
-    or ``2 (dim - 1)`` (pyramidal, whose edge forces each carry a unit normal component).
-    Shared with the ``mjx`` backend."""
-    dim = np.asarray(dim)
-    return np.where(cone_elliptic | (dim == 1), 1, 2 * (dim - 1))
 
 
 def raw_shapes(model: mujoco.MjModel, nbt: int, npair: int, n_arms: int = 1) -> dict:
@@ -72,9 +63,9 @@ def raw_layout(shapes: dict) -> tuple:
     return tuple(layout), off
 
 
-def buffer_spec(model: mujoco.MjModel, width: int, varying: dict) -> tuple:
+def buffer_spec(model: mujoco.MjModel, width: int, span: int, varying: dict) -> tuple:
     """``((name, dtype, per-world shape), ...)`` of one batch buffer (module docstring)."""
-    spec = [("flat", "float64", (width,)), ("act", "float64", (model.na,)),
+    spec = [("flat", "float64", (width,)), ("span", "float64", (span,)), ("act", "float64", (model.na,)),
             ("qacc_warmstart", "float64", (model.nv,)), ("ctrl", "float64", (model.nu,)),
             ("qfrc", "float64", (model.nv,)), ("failed", "bool", ()), ("reason", "int32", ())]
     spec += [("varying/" + k, "float64", tuple(np.shape(v)[1:])) for k, v in varying.items()]
@@ -135,8 +126,7 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
     s_act, s_warm, ctrl, qfrc = views["act"], views["qacc_warmstart"], views["ctrl"], views["qfrc"]
     failed, reason = views["failed"], views["reason"]
     varying = [(k[len("varying/"):], v) for k, v in views.items() if k.startswith("varying/")]
-    sites = list(li.tcp_sites)
-    npair = li.pair_weight.shape[1]
+    span, sources = views["span"], li.plan.sources(d)
     dt = m.opt.timestep
     has_act = m.na > 0
     for i in range(lo, hi):
@@ -167,28 +157,8 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
         s_warm[i] = d.qacc_warmstart
         if has_act:
             s_act[i] = d.act
-        write_obs(m, d, i, raw, li, sites, npair)
-
-
-def write_obs(m: mujoco.MjModel, d: mujoco.MjData, i: int, raw: dict, li: LoopIndex, sites: list,
-              npair: int):
-    """Copy world ``i``'s raw observation (all but time/qpos/qvel) out of ``d`` after ``mj_forward``."""
-    jac = raw["jac"]
-    for a, site in enumerate(sites):   # (list indexing below: one row per arm)
-        mujoco.mj_jacSite(m, d, jac[i, a, :3], jac[i, a, 3:], site)
-    mujoco.mj_fullM(m, d, raw["M"][i])
-    raw["frc"][i] = (d.qfrc_bias, d.qfrc_gravcomp, d.qfrc_smooth, d.qfrc_constraint, d.qfrc_passive,
-                     d.qfrc_actuator)
-    raw["tcp_pos"][i] = d.site_xpos[sites]
-    raw["tcp_mat"][i] = d.site_xmat[sites]
-    if len(li.body_ids):
-        bids = li.body_ids
-        raw["xpos"][i] = d.xpos[bids]
-        raw["xquat"][i] = d.xquat[bids]
-        raw["cvel"][i] = d.cvel[bids]
-        raw["com_root"][i] = d.subtree_com[li.body_root]
-    if npair:
-        raw["contact_force"][i] = pair_forces(m, d, li)
+        copy_world(m, d, span[i], sources, li.plan, li.pair_weight, li.elliptic)
+    fill_raw(span, raw, li.plan, slice(lo, hi))
 
 
 def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, with_commands: bool,
@@ -197,14 +167,15 @@ def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, wit
     (``parallel="rollout"``'s pass after ``mujoco.rollout`` stepped them). ``models[i]`` is world
     i's model (or one model for all, when ``models`` is an MjModel). The stored warm start becomes
     the solved ``qacc`` at the new state, the next step's exact answer there."""
-    s_warm, ctrl, qfrc = views["qacc_warmstart"], views["ctrl"], views["qfrc"]
+    s_warm, ctrl, qfrc, span = views["qacc_warmstart"], views["ctrl"], views["qfrc"], views["span"]
     one = models if isinstance(models, mujoco.MjModel) else None
-    sites, npair = list(li.tcp_sites), li.pair_weight.shape[1]
+    sources = li.plan.sources(d)
     has_act = d.act.shape[0] > 0
     if not with_commands:
         d.ctrl[:] = 0.0
         d.qfrc_applied[:] = 0.0
-    for i in worlds:
+    worlds = np.asarray(worlds, np.int64)
+    for i in worlds.tolist():
         m = one if one is not None else models[i]
         load_state(d, views, raw, i, has_act)
         if with_commands:
@@ -212,28 +183,8 @@ def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, wit
             d.qfrc_applied[:] = qfrc[i]
         mujoco.mj_forward(m, d)
         s_warm[i] = d.qacc
-        write_obs(m, d, i, raw, li, sites, npair)
-
-
-def pair_forces(m: mujoco.MjModel, d: mujoco.MjData, li: LoopIndex):
-    """(npair,) summed contact normal force [N] per tracked geom pair (0.0 without contacts)."""
-    if d.ncon == 0:
-        return 0.0
-    c = d.contact
-    adr = c.efc_address
-    keep = (adr >= 0) & (c.exclude == 0)
-    if li.elliptic:   # fast path (one normal row per contact; the same floats as below, fewer numpy calls)
-        geom = c.geom[keep]
-        return d.efc_force[adr[keep]] @ li.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
-    if not keep.any():
-        return 0.0
-    adr, dim, geom = adr[keep], c.dim[keep], c.geom[keep]
-    rows = normal_force_rows(li.elliptic, dim)
-    if np.all(rows == 1):
-        fn = d.efc_force[adr]
-    else:
-        fn = np.array([d.efc_force[a:a + r].sum() for a, r in zip(adr, rows)])
-    return fn @ li.pair_weight[geom[:, 0] * m.ngeom + geom[:, 1]]
+        copy_world(m, d, span[i], sources, li.plan, li.pair_weight, li.elliptic)
+    fill_raw(span, raw, li.plan, worlds)
 
 
 def worker_main(fd: int):
