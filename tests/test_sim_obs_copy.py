@@ -1,7 +1,7 @@
 """The ``mujoco`` backend's observation copy-out (``mujoco_obs``: span rows + batch gathers, contact
 sensors) against MuJoCo's own API on an independent MjData per world (``mj_jacSite``,
 ``mj_fullM``, ``mj_contactForce`` over ``d.contact``, the MjData fields), on the tool and FR3
-BoxFlip scenes in contact; the exact sum when a pair has more contacts than sensor slots (elliptic
+BoxFlip scenes in contact, the two-arm foam scene and the FR3 peg scene; the exact sum when a pair has more contacts than sensor slots (elliptic
 and pyramidal cones); and the contact sensors leaving the physics bit-for-bit unchanged."""
 import jax
 import mujoco
@@ -59,8 +59,9 @@ def _reference(scene, phys, w, i):
                 com_root=d.subtree_com[idx.body_root], contact_force=force)
 
 
-@pytest.mark.parametrize("task_name", ["boxflip", "boxflip_fr3"])
-def test_copy_out_matches_the_mujoco_api(task_name):
+@pytest.mark.parametrize("task_name,touches", [("boxflip", True), ("boxflip_fr3", True),
+                                               ("foam", False), ("peg_cyl16", False)])   # foam: two arms
+def test_copy_out_matches_the_mujoco_api(task_name, touches):
     task = get_task(task_name)
     be = make_backend("mujoco", task, n_threads=2)
     phys, w = _drive(be, task)
@@ -72,7 +73,7 @@ def test_copy_out_matches_the_mujoco_api(task_name):
         for name, want in ref.items():
             np.testing.assert_allclose(w.raw[name][i], want, rtol=1e-12, atol=1e-12, err_msg=name)
         touching += int(np.sum(ref["contact_force"] > 0))
-    assert touching >= 1                   # the check saw contact forces
+    assert touching >= 1 or not touches    # the check saw contact forces
 
 
 class _BoxFinger(type(TASK)):
