@@ -314,11 +314,13 @@ class MujocoBackend:
             raw["qvel"][live] = last[:, 1 + nq:1 + nq + nv]
             views["act"][live] = last[:, 1 + nq + nv:]
         # The observation pass on the same threads: mj_forward releases the GIL, the copy-out is short.
-        chunks = [c for c in np.array_split(live, self.n_threads) if c.size]
-        run = lambda k: mw.observe_worlds(models, self._rdatas[k], views, raw, chunks[k], nsteps > 0, self._loop)
+        rows = mw.input_rows(views, raw, live, nsteps > 0)
+        chunks = [c for c in np.array_split(np.arange(live.size), self.n_threads) if c.size]
+        run = lambda c: mw.observe_worlds(models, self._rdatas[c], views, raw, live[chunks[c]], rows[chunks[c]],
+                                          self._loop)
         if self._pool is None or len(chunks) < 2:
-            for k in range(len(chunks)):
-                run(k)
+            for c in range(len(chunks)):
+                run(c)
         else:
             list(self._pool.map(run, range(len(chunks))))
 

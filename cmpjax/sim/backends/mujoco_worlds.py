@@ -104,14 +104,35 @@ def set_model_fields(model: mujoco.MjModel, nominal: mujoco.MjModel, restore, un
         getattr(model, name)[...] = val
 
 
-def load_state(d: mujoco.MjData, views: dict, raw: dict, i: int, has_act: bool) -> None:
-    """Swap world ``i``'s state (time, qpos, qvel, warm start, activations) into ``d``."""
-    d.time = raw["time"][i]
-    d.qpos[:] = raw["qpos"][i]
-    d.qvel[:] = raw["qvel"][i]
-    d.qacc_warmstart[:] = views["qacc_warmstart"][i]
-    if has_act:
-        d.act[:] = views["act"][i]
+_ST = mujoco.mjtState
+# One world's state and commands as ``mj_setState`` reads them (components in ascending bit order):
+# one C call per world instead of seven array copies.
+_INPUT_FIELDS = tuple(sorted((("time", _ST.mjSTATE_TIME), ("qpos", _ST.mjSTATE_QPOS), ("qvel", _ST.mjSTATE_QVEL),
+                              ("act", _ST.mjSTATE_ACT), ("qacc_warmstart", _ST.mjSTATE_WARMSTART),
+                              ("ctrl", _ST.mjSTATE_CTRL), ("qfrc", _ST.mjSTATE_QFRC_APPLIED)), key=lambda f: int(f[1])))
+STATE = _ST.mjSTATE_TIME | _ST.mjSTATE_QPOS | _ST.mjSTATE_QVEL | _ST.mjSTATE_ACT | _ST.mjSTATE_WARMSTART
+INPUT = STATE | _ST.mjSTATE_CTRL | _ST.mjSTATE_QFRC_APPLIED
+
+
+def input_rows(views: dict, raw: dict, worlds, with_commands: bool) -> np.ndarray:
+    """``(len(worlds), n)`` rows of ``INPUT`` for ``mj_setState``: each world's stored time, qpos,
+    qvel, activations and warm start, and its ``ctrl``/``qfrc`` (zeros unless ``with_commands``)."""
+    src = dict(time=raw["time"][worlds, None], qpos=raw["qpos"][worlds], qvel=raw["qvel"][worlds],
+               act=views["act"][worlds], qacc_warmstart=views["qacc_warmstart"][worlds])
+    for name in ("ctrl", "qfrc"):
+        src[name] = views[name][worlds] if with_commands else np.zeros_like(views[name][worlds])
+    return np.concatenate([src[name] for name, _ in _INPUT_FIELDS], axis=1)
+
+
+def _state_columns(m: mujoco.MjModel) -> dict:
+    """Column slices of time, qpos, qvel, act, qacc_warmstart in a row of ``STATE``."""
+    sizes = dict(time=1, qpos=m.nq, qvel=m.nv, act=m.na, qacc_warmstart=m.nv)
+    cols, c = {}, 0
+    for name, _ in _INPUT_FIELDS:
+        if name in sizes:
+            cols[name] = slice(c, c + sizes[name])
+            c += sizes[name]
+    return cols
 
 
 def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo: int, hi: int,
@@ -122,65 +143,58 @@ def step_worlds(m: mujoco.MjModel, d: mujoco.MjData, views: dict, raw: dict, lo:
     A world whose step made MuJoCo reset it (time did not advance, or non-finite qpos), whose
     ``|qvel|`` exceeds ``li.max_qvel`` is marked failed with a reason and keeps its last good
     state and observation."""
-    s_time, s_qpos, s_qvel = raw["time"], raw["qpos"], raw["qvel"]
-    s_act, s_warm, ctrl, qfrc = views["act"], views["qacc_warmstart"], views["ctrl"], views["qfrc"]
     failed, reason = views["failed"], views["reason"]
     varying = [(k[len("varying/"):], v) for k, v in views.items() if k.startswith("varying/")]
     span, sources = views["span"], li.plan.sources(d)
     dt = m.opt.timestep
-    has_act = m.na > 0
-    for i in range(lo, hi):
+    cols = _state_columns(m)
+    qpos_c, qvel_c = cols["qpos"], cols["qvel"]
+    rows = input_rows(views, raw, slice(lo, hi), nsteps > 0)
+    out = np.empty((hi - lo, cols["qacc_warmstart"].stop))
+    good = np.zeros(hi - lo, bool)
+    for k, i in enumerate(range(lo, hi)):
         if failed[i]:
             continue
         for name, val in varying:
             getattr(m, name)[...] = val[i]
-        load_state(d, views, raw, i, has_act)
-        if nsteps:
-            d.ctrl[:] = ctrl[i]
-            d.qfrc_applied[:] = qfrc[i]
-            for _ in range(nsteps):
-                mujoco.mj_step(m, d)
-        else:
-            d.ctrl[:] = 0.0
-            d.qfrc_applied[:] = 0.0
+        mujoco.mj_setState(m, d, rows[k], INPUT)
+        for _ in range(nsteps):
+            mujoco.mj_step(m, d)
         mujoco.mj_forward(m, d)
-        vmax = np.abs(d.qvel).max() if m.nv else 0.0
-        if abs(d.time - (s_time[i] + nsteps * dt)) > 0.5 * dt or not np.isfinite(d.qpos).all():
+        y = out[k]
+        mujoco.mj_getState(m, d, y, STATE)
+        if abs(y[0] - (rows[k, 0] + nsteps * dt)) > 0.5 * dt or not np.isfinite(y[qpos_c]).all():
             failed[i], reason[i] = True, REASON_NAN
             continue
+        vmax = np.abs(y[qvel_c]).max() if m.nv else 0.0
         if not vmax < li.max_qvel:
             failed[i], reason[i] = True, REASON_NAN if not np.isfinite(vmax) else REASON_DIVERGED
             continue
-        s_time[i] = d.time
-        s_qpos[i] = d.qpos
-        s_qvel[i] = d.qvel
-        s_warm[i] = d.qacc_warmstart
-        if has_act:
-            s_act[i] = d.act
+        good[k] = True
         copy_world(m, d, span[i], sources, li.plan, li.pair_weight, li.elliptic)
+    done = lo + np.flatnonzero(good)
+    y = out[good]
+    raw["time"][done] = y[:, 0]
+    for name in ("qpos", "qvel"):
+        raw[name][done] = y[:, cols[name]]
+    for name in ("act", "qacc_warmstart"):
+        views[name][done] = y[:, cols[name]]
     fill_raw(span, raw, li.plan, slice(lo, hi))
 
 
-def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, with_commands: bool,
-                   li: LoopIndex):
+def observe_worlds(models, d: mujoco.MjData, views: dict, raw: dict, worlds, rows: np.ndarray, li: LoopIndex):
     """Raw observation of ``worlds`` (indices) at their stored state: ``mj_forward`` + copy-out
-    (``parallel="rollout"``'s pass after ``mujoco.rollout`` stepped them). ``models[i]`` is world
-    i's model (or one model for all, when ``models`` is an MjModel). The stored warm start becomes
-    the solved ``qacc`` at the new state, the next step's exact answer there."""
-    s_warm, ctrl, qfrc, span = views["qacc_warmstart"], views["ctrl"], views["qfrc"], views["span"]
+    (``parallel="rollout"``'s pass after ``mujoco.rollout`` stepped them). ``rows``: their
+    ``input_rows``. ``models[i]`` is world i's model (or one model for all, when ``models`` is an
+    MjModel). The stored warm start becomes the solved ``qacc`` at the new state, the next step's
+    exact answer there."""
+    s_warm, span = views["qacc_warmstart"], views["span"]
     one = models if isinstance(models, mujoco.MjModel) else None
     sources = li.plan.sources(d)
-    has_act = d.act.shape[0] > 0
-    if not with_commands:
-        d.ctrl[:] = 0.0
-        d.qfrc_applied[:] = 0.0
     worlds = np.asarray(worlds, np.int64)
-    for i in worlds.tolist():
+    for k, i in enumerate(worlds.tolist()):
         m = one if one is not None else models[i]
-        load_state(d, views, raw, i, has_act)
-        if with_commands:
-            d.ctrl[:] = ctrl[i]
-            d.qfrc_applied[:] = qfrc[i]
+        mujoco.mj_setState(m, d, rows[k], INPUT)
         mujoco.mj_forward(m, d)
         s_warm[i] = d.qacc
         copy_world(m, d, span[i], sources, li.plan, li.pair_weight, li.elliptic)
