@@ -231,9 +231,11 @@ class MujocoBackend:
     def observe(self, worlds: CPUWorlds) -> SimObs:
         """Batched SimObs (B, ...) as JAX arrays (float32 unless x64): a copy of the packed raw
         buffer goes to the device as ONE array (one transfer per tick instead of one per field; a
-        copy, because on CPU JAX may alias host memory that the next step overwrites) and is
-        unpacked by static slices inside the jitted ``build_obs``."""
-        return self._build_obs(jax.device_put(np.array(worlds.flat)), worlds.layout)
+        copy, because on CPU JAX may alias host memory that the next step overwrites), made in
+        JAX's float type in the same pass (the rounding JAX's own conversion does, half the bytes
+        without x64), and is unpacked by static slices inside the jitted ``build_obs``."""
+        flat = np.array(worlds.flat, dtype=jax.dtypes.canonicalize_dtype(np.float64))
+        return self._build_obs(jax.device_put(flat), worlds.layout)
 
     def status(self, worlds: CPUWorlds) -> WorldStatus:
         """Copies: JAX may read a host array after this returns, and the next step overwrites it."""
