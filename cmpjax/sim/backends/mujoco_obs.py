@@ -3,16 +3,15 @@ gathers (numpy + C MuJoCo only, imported by the worker processes).
 
 After ``mj_forward`` every value an observation reads lies in ``MjData``'s fixed buffer: the frames
 (``xpos, xquat, site_xpos, site_xmat``), velocities (``cvel``), centres of mass (``subtree_com``),
-the motion subspace (``cdof``), the sparse inertia (``M``), the six generalized forces of
-``mujoco_worlds.FRC`` and ``sensordata``, where one ``mjSENS_CONTACT`` sensor per tracked contact
+the motion subspace (``cdof``), the sparse inertia (``M``), the six generalized forces ``FRC``
+and ``sensordata``, where one ``mjSENS_CONTACT`` sensor per tracked contact
 pair (``add_pair_sensors``) sums the pair's contacts in C. ``ObsPlan`` merges those fields into a
 few contiguous runs of that buffer; per world, ``copy_world`` writes the runs into one row of a
-``(B, S)`` span buffer (one numpy copy per run where the per-field copy-out made ~20 Python calls
-and gathers, 75-83 us per world on the 2-core machine, ``benchmarks/README.md``), and ``fill_raw``
-turns the rows into the raw observation buffers (``mujoco_worlds.raw_shapes``) for a whole slice
-of the batch at once:
+``(B, S)`` span buffer (one numpy copy per run where a per-field copy-out makes ~20 Python calls
+and gathers; timings in ``benchmarks/README.md``), and ``fill_raw`` turns the rows into the raw
+observation buffers (``mujoco_worlds.raw_shapes``) for a whole slice of the batch at once:
 
-  tcp_pos, tcp_mat, xpos, xquat, cvel, com_root, frc: columns of the span (one ``np.take``);
+  tcp_pos, tcp_mat, xpos, xquat, cvel, com_root, frc: columns of the span;
   M (nv, nv):  the scatter ``mj_fullM`` does (``mju_sym2dense``), its indices found once by
                scattering 1 .. nM through ``mj_fullM``;
   jac (A, 6, nv): MuJoCo's ``mj_jac`` at each TCP site p: for every dof j of the site body's chain,
