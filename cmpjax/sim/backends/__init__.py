@@ -4,10 +4,12 @@
 ``reset(physics) -> worlds``, ``step_control(worlds, ctrl (B, n), joint_torque=None) -> worlds``,
 ``observe(worlds) -> SimObs (B, ...)``, ``status(worlds) -> WorldStatus``, attributes ``name``,
 ``is_jax`` (mjx: every method is pure and jit-able; mujoco: ``worlds`` is a mutable numpy batch),
-``scene``, ``index``, ``model`` (nominal ``MjModel``). ``auto`` picks ``mjx`` when JAX has a GPU.
+``scene``, ``index``, ``model`` (nominal ``MjModel``; the ``mujoco`` backend's is
+``Scene.sensed_model``, with the contact-pair sensors). ``auto`` picks ``mjx`` when JAX has a GPU.
 
 JAX is imported on first use, not here: the ``mujoco`` backend's worker processes import
-``backends.mujoco_worlds`` (numpy + MuJoCo only) and start without importing JAX.
+``backends.mujoco_worlds`` and ``backends.mujoco_obs`` (numpy + MuJoCo only) and start without
+importing JAX.
 """
 from __future__ import annotations
 
