@@ -35,6 +35,7 @@ FRC = ("qfrc_bias", "qfrc_gravcomp", "qfrc_smooth", "qfrc_constraint", "qfrc_pas
 PAIR_SLOTS = 16          # contacts one pair sensor reports (more are caught and summed exactly)
 MAX_GAP = 1024           # bytes between two fields below which one run copies both (and the gap)
 SENSOR_PREFIX = "cmpjax_pair"
+_SLOT = 4                # values per sensor slot: found, force (3)
 _FOUND_FORCE = (1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)) | (1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE))
 
 
@@ -121,28 +122,23 @@ def obs_plan(model: mujoco.MjModel, tcp_sites, body_ids, body_root, npair: int) 
     if npair:
         fields.append("sensordata")
     ext = {f: (_address(d, f), getattr(d, f).size * 8) for f in fields if getattr(d, f).size}
-    runs = []          # [first field, start address, end address]
+    runs, first_col, col = [], {}, 0       # runs: [first field, start address, end address]
     for f, (a, n) in sorted(ext.items(), key=lambda kv: kv[1][0]):
         if runs and a - runs[-1][2] < MAX_GAP:
             runs[-1][2] = max(runs[-1][2], a + n)
         else:
+            col += (runs[-1][2] - runs[-1][1]) // 8 if runs else 0
             runs.append([f, a, a + n])
-    start_col, col = {}, 0
-    for f, a, e in runs:
-        start_col[f] = (a, col)
-        col += (e - a) // 8
+        first_col[f] = col + (a - runs[-1][1]) // 8
+    span_width = col + ((runs[-1][2] - runs[-1][1]) // 8 if runs else 0)
     base = _address(d, "qpos")
 
     def cols(field: str, rows=None, width: int = 1) -> np.ndarray:
         """(len(rows), width) span columns of ``field``'s rows (all rows when None)."""
-        a = ext[field][0] if field in ext else None
-        if a is None:
+        if field not in first_col:                 # an empty field
             return np.zeros((0, width), np.int64)
-        run_a, run_c = max((v for v in start_col.values() if v[0] <= a), key=lambda v: v[0])
-        first = run_c + (a - run_a) // 8
-        n_rows = getattr(d, field).size // width
-        rows = np.arange(n_rows) if rows is None else np.asarray(rows, np.int64)
-        return first + rows[:, None] * width + np.arange(width)
+        rows = np.arange(getattr(d, field).size // width) if rows is None else np.asarray(rows, np.int64)
+        return first_col[field] + rows[:, None] * width + np.arange(width)
 
     sites = np.asarray(tcp_sites, np.int64)
     direct = np.concatenate([cols(f, None, nv).reshape(-1) for f in FRC] + [
@@ -167,11 +163,11 @@ def obs_plan(model: mujoco.MjModel, tcp_sites, body_ids, body_root, npair: int) 
         adr = np.asarray(model.sensor_adr[sensors], np.int64)
         sens = cols("sensordata").reshape(-1)
         found = tuple(int(sens[a]) for a in adr)
-        normal = sens[adr[:, None] + 4 * np.arange(PAIR_SLOTS)[None, :] + 1]
+        normal = sens[adr[:, None] + _SLOT * np.arange(PAIR_SLOTS)[None, :] + 1]   # force[0] after found
     else:
         found, normal = (), np.zeros((0, PAIR_SLOTS), np.int64)
     return ObsPlan(runs=tuple((f, (e - a) // 8) for f, a, e in runs),
-                   offsets=tuple(a - base for _, a, _ in runs), width=col, direct=direct,
+                   offsets=tuple(a - base for _, a, _ in runs), width=span_width, direct=direct,
                    m_cols=m_cols, m_zero=src < 0, cdof=cols("cdof", None, 6), chain=chain,
                    site_pos=cols("site_xpos", sites, 3), site_com=cols("subtree_com", roots, 3),
                    found=found, normal=normal)
@@ -186,10 +182,12 @@ def copy_world(m: mujoco.MjModel, d: mujoco.MjData, row: np.ndarray, sources: li
         n = src.shape[0]
         row[c:c + n] = src
         c += n
+    exact = None
     for k, col in enumerate(plan.found):
         if row[col] > PAIR_SLOTS:
+            exact = pair_forces(m, d, pair_weight, elliptic) if exact is None else exact
             row[plan.normal[k]] = 0.0
-            row[plan.normal[k, 0]] = pair_forces(m, d, pair_weight, elliptic)[k]
+            row[plan.normal[k, 0]] = exact[k]
 
 
 def fill_raw(span: np.ndarray, raw: dict, plan: ObsPlan, rows) -> None:
