@@ -8,6 +8,8 @@
 # Run folders: /tmp/cmpjax_seeds/<task>/d<seed>_t<train_seed>; the training seeds after the first
 # of a data seed reuse its data stages (--reuse-data); RESUME=1 continues the runs (machine still
 # warm). OUT gets pool.md, pool.json, one log per run and each run's tables.md.
+# LANES=data (a small CPU): one process per data seed at a time, its training seeds one after
+# another, instead of every pair side by side; limit_s is then per run.
 set -u
 task=${1:?usage: gpu_gipd_seeds.sh TASK OUT "DATA_SEEDS" "TRAIN_SEEDS" [limit_s]}
 out=${2:?OUT}
@@ -45,12 +47,14 @@ run() {  # run DATA_SEED TRAIN_SEED FIRST_TRAIN_SEED
     seed=$d train_seed=$t backend=mujoco n_threads=1 eval.clips=false ${ARGS:-} >> "$out/run_d${d}_t${t}.log" 2>&1
 }
 dirs=()
+first=${tseeds%% *}
 for d in $dseeds; do
-  first=${tseeds%% *}
-  for t in $tseeds; do
-    run "$d" "$t" "$first" &
-    dirs+=("$root/d${d}_t${t}")
-  done
+  for t in $tseeds; do dirs+=("$root/d${d}_t${t}"); done
+  if [ "${LANES:-}" = data ]; then
+    ( for t in $tseeds; do run "$d" "$t" "$first"; done ) &
+  else
+    for t in $tseeds; do run "$d" "$t" "$first" & done
+  fi
 done
 wait
 echo "[gpu_gipd_seeds] runs done, wall=$(( $(date +%s) - t0 )) s" >> "$out/seeds.log"

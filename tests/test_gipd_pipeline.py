@@ -86,6 +86,17 @@ def test_results_unchanged_by_the_harness_move(run_dir):
     assert json.loads((run_dir / "metrics.json").read_text())["eval"] == golden["metrics"]
 
 
+def test_demonstrations_log_the_control_rate_wrench(run_dir):
+    """ACP's spectrogram is cut from the demonstrator's wrench at every control tick: its every
+    LOG_EVERY-th sample is the logged (50 Hz) entry, and the ticks between are their own samples."""
+    from cmpjax.methods.gipd.episodes import LOG_EVERY, Episodes
+    demos = Episodes.load(run_dir / "data" / "demos.npz")
+    stream, k = demos.control_rate_wrench()
+    assert k == LOG_EVERY and stream.shape == (demos.n, 1 + (demos.wrench.shape[1] - 1) * k, 6)
+    np.testing.assert_array_equal(stream[:, ::k], demos.wrench)
+    assert np.all(np.isfinite(stream)) and np.abs(stream[:, 1::k] - stream[:, ::k][:, :-1]).max() > 0
+
+
 def test_gipd_trials_log_the_executor_decomposition(run_dir):
     """The evaluation trials keep the executor's nominal position and interaction direction, so
     GIPD's commanded position splits into eq. 20's ``p0 + rho n`` (exact until Z can latch the held

@@ -126,6 +126,32 @@ class ParamHead(nn.Module):
         return nn.Dense(self.out_dim, kernel_init=init)(z)
 
 
+class SpectrogramEncoder(nn.Module):
+    """Small 2-D CNN over per-channel time-frequency maps: ``(*B, frames, bins, C) -> (*B, out_dim)``.
+
+    ``Conv 3x3 stride 2 -> GroupNorm -> Mish`` per entry of ``features``, flattened (the maps'
+    positions in time and frequency kept) and mapped by a dense layer. A small stand-in for the ResNet
+    that ACP (Hou et al. 2024) runs over its wrench spectrogram (reconstruction: sized for CPU training).
+    """
+
+    out_dim: int = 64
+    features: Sequence[int] = (16, 32)
+    n_groups: int = 8
+
+    @nn.compact
+    def __call__(self, x):
+        x = jnp.asarray(x)
+        if x.ndim < 3:
+            raise ValueError(f"x must have shape (..., frames, bins, C), got {x.shape}")
+        batch = x.shape[:-3]
+        h = x.reshape((-1,) + x.shape[-3:])
+        for f in self.features:
+            h = nn.Conv(f, (3, 3), strides=(2, 2), padding="SAME")(h)
+            h = mish(nn.GroupNorm(num_groups=min(self.n_groups, f))(h))
+        h = nn.Dense(self.out_dim)(h.reshape(h.shape[0], -1))
+        return h.reshape(batch + (self.out_dim,))
+
+
 class ConditionalUnet1D(nn.Module):
     """FiLM-conditioned 1-D temporal U-Net denoiser with a pluggable head (Chi et al. 2023).
 

@@ -7,7 +7,8 @@ finally scaled to [0, 1] with a min-max scaler fitted on data (the paper uses sc
 ``MinMaxScaler``). The paper gives no numbers for window, overlap or pool size; they are
 configurable (reconstruction).
 
-Batch form: :func:`features` maps a stream ``(..., T, C)`` to ``(..., F, n_pool * C)``.
+Batch form: :func:`features` maps a stream ``(..., T, C)`` to ``(..., F, n_pool * C)``;
+:func:`spectrogram` keeps one unpooled time-frequency map per channel (the ACP baseline's input).
 Streaming form for the control loop: :func:`stream_init` / :func:`stream_step` keep a ring of the
 last ``window`` samples and emit a feature (with a ``valid`` flag) every ``hop`` samples, equal
 to the batch features at the same frames.
@@ -133,6 +134,27 @@ def features(params: SpectralParams, x) -> jnp.ndarray:
     """
     x = trailing("x", x, (params.channels,))
     return block_spectrum(params, frame(x, params.window, params.hop))
+
+
+def spectrogram(params: SpectralParams, x, bins: int | None = None) -> jnp.ndarray:
+    """Magnitude spectrogram of a stream, one time-frequency map per channel (unpooled).
+
+    Args:
+      params: ``pool`` must be 1.
+      x: ``(..., T, C)`` stream, ``T >= window``.
+      bins: keep the lowest this many frequency bins (default all ``n_bins``).
+    Returns:
+      ``(..., F, bins, C)``: frame f covers samples ``[f*hop, f*hop + window)``, bin j is frequency
+      ``j / (window dt)``; the same magnitudes as :func:`features`.
+    """
+    if params.pool != 1:
+        raise ValueError(f"spectrogram needs pool=1 (unpooled bins), got pool={params.pool}")
+    bins = params.n_bins if bins is None else bins
+    if not 1 <= bins <= params.n_bins:
+        raise ValueError(f"bins must be in [1, {params.n_bins}] for window {params.window}, got {bins}")
+    f = features(params, x)                                   # (..., F, C * n_bins), channel-major
+    f = f.reshape(f.shape[:-1] + (params.channels, params.n_bins))
+    return jnp.swapaxes(f, -1, -2)[..., :bins, :]
 
 
 def fit_minmax(X, mask=None) -> MinMax:

@@ -9,9 +9,16 @@ chunk whose first increment exceeds ``max_pos_step`` m or ``max_rot_step`` rad a
 previous command until the next query. A query's first ``execute`` steps are executed (the same
 action horizon as the DP baseline).
 
-Adaptation (like the paper's 7 kHz -> 1 kHz one): the wrench history is the 50 Hz log-rate stream
-of the last ``16`` samples, encoded by short-time Fourier features (Blackman-Harris windows of 8
-samples, hop 4: :mod:`cmpjax.learn.spectral`), min-max scaled on the training set. Labels follow
+Wrench input as GIPD Sec. IV-C adapts ACP's (7 kHz sensor -> the FR3's 1 kHz estimate): a
+spectrogram of the control-rate wrench with a 73 ms window and a 55 ms hop, 18 frames (about 1 s of
+history) of the lowest 30 bins per axis, percentile-normalised per axis map on the training set.
+Here the control rate is 500 Hz, so a window has 36 samples and 19 bins below Nyquist: the encoder
+input is ``6 x 19 x 18`` (:class:`WrenchEncoding`). Reconstruction, where the paper is silent:
+log(1 + magnitude) maps with a Blackman-Harris window (:func:`cmpjax.learn.spectral.spectrogram`),
+each axis map scaled so that its 1st and 99th training percentiles go to -1 and 1, and a small CNN
+(:class:`cmpjax.learn.nets.SpectrogramEncoder`) trained with the denoiser in place of ACP's ResNet.
+Training windows take their wrench from the demonstrator's control-rate log
+(``Episodes.wrench_ticks``), the executor keeps the same samples in a ring buffer. Labels follow
 ACP's approximate-compliance rule: ``k`` falls from ``k_high`` to ``k_low`` as the demonstrated
 force rises (GIPD eq. 6's ramp), and ``x_vt = x_ref - f / k`` so that the spring reproduces the
 demonstrated force ``f`` at the reference pose. The policy runs inside the executor at each
@@ -24,6 +31,7 @@ from __future__ import annotations
 
 import functools
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,13 +44,42 @@ from cmpjax.io import checkpoints
 from cmpjax.learn import diffusion, nets, spectral
 from cmpjax.learn import train as tr
 from cmpjax.methods.gipd import data as gdata
-from cmpjax.methods.gipd.episodes import LOG_EVERY
 from cmpjax.methods.gipd.execution import check_execute, push_history
 from cmpjax.sim.rollout import ParamFn
 
 ACT_DIM = 10
-BUF = 16
-SPEC = spectral.SpectralParams(window=8, hop=4, pool=2, channels=6)
+PERCENTILES = (1.0, 99.0)     # of each axis map over the training windows -> [-1, 1]
+
+
+@struct.dataclass
+class WrenchEncoding:
+    """Static spectrogram layout of ACP's wrench input, in control ticks: ``window`` samples per
+    STFT frame, ``hop`` between frames, ``frames`` frames, the lowest ``bins`` bins."""
+
+    window: int = struct.field(pytree_node=False)
+    hop: int = struct.field(pytree_node=False)
+    frames: int = struct.field(pytree_node=False)
+    bins: int = struct.field(pytree_node=False)
+
+    @property
+    def buffer(self) -> int:
+        """Control-rate wrench samples the spectrogram covers."""
+        return self.window + (self.frames - 1) * self.hop
+
+    @property
+    def params(self) -> spectral.SpectralParams:
+        return spectral.SpectralParams(window=self.window, hop=self.hop, pool=1, channels=6)
+
+
+def wrench_encoding(c, control_dt: float) -> WrenchEncoding:
+    """The :class:`WrenchEncoding` of an ``ACPConfig`` at control period ``control_dt`` s (bins
+    capped at the window's ``window // 2 + 1``)."""
+    window = max(2, int(round(c.wrench_window_s / control_dt)))
+    hop = max(1, int(round(c.wrench_hop_s / control_dt)))
+    if c.wrench_frames < 1 or c.wrench_bins < 1:
+        raise ValueError(f"acp.wrench_frames and acp.wrench_bins must be >= 1, got {c.wrench_frames}, {c.wrench_bins}")
+    return WrenchEncoding(window=window, hop=hop, frames=int(c.wrench_frames),
+                          bins=min(int(c.wrench_bins), window // 2 + 1))
 
 
 @struct.dataclass
@@ -52,29 +89,68 @@ class ACPModel:
     variables: dict
     obs_norm: gdata.Normalizer
     act_norm: gdata.Normalizer
-    spec: spectral.MinMax
+    spec_norm: gdata.Normalizer
+    enc: WrenchEncoding
     h_o: int = struct.field(pytree_node=False)
     horizon: int = struct.field(pytree_node=False)
     diffusion_steps: int = struct.field(pytree_node=False)
     sample_steps: int = struct.field(pytree_node=False)
     down_dims: tuple = struct.field(pytree_node=False)
+    wrench_embed: int = struct.field(pytree_node=False, default=64)
 
 
-def network(down_dims) -> nets.ConditionalUnet1D:
-    return nets.ConditionalUnet1D(head=nets.TrajectoryHead(ACT_DIM), down_dims=tuple(down_dims))
+class ACPNetwork(nn.Module):
+    """ACP's denoiser: the wrench spectrogram encoded by a CNN, concatenated with the flat observation
+    history, conditions a 1-D U-Net over the action chunk. ``encode(obs, spec) -> cond`` once per query,
+    ``denoise(z, k, cond)`` per sampling step; ``__call__`` is both (training)."""
+
+    down_dims: tuple
+    wrench_embed: int
+
+    def setup(self):
+        self.wrench = nets.SpectrogramEncoder(self.wrench_embed)
+        self.unet = nets.ConditionalUnet1D(head=nets.TrajectoryHead(ACT_DIM), down_dims=tuple(self.down_dims))
+
+    def encode(self, obs, spec):
+        return jnp.concatenate([obs, self.wrench(spec)], -1)
+
+    def denoise(self, z, k, cond):
+        return self.unet(z, k, cond)
+
+    def __call__(self, z, k, obs, spec):
+        return self.denoise(z, k, self.encode(obs, spec))
 
 
-def wrench_features(buf, scaler: spectral.MinMax | None = None):
-    """STFT features of a wrench buffer ``(..., BUF, 6)`` -> ``(..., F)``."""
-    f = spectral.features(SPEC, buf)
-    f = f.reshape(f.shape[:-2] + (-1,))
-    return f if scaler is None else spectral.minmax_scale(scaler, f)
+def network(model: ACPModel) -> ACPNetwork:
+    return ACPNetwork(down_dims=tuple(model.down_dims), wrench_embed=model.wrench_embed)
 
 
-def _cond(model: ACPModel, hist, buf):
+def log_spectrogram(enc: WrenchEncoding, buf):
+    """``log(1 + |STFT|)`` maps of a control-rate wrench buffer ``(..., enc.buffer, 6)`` oldest
+    first -> ``(..., frames, bins, 6)``."""
+    return jnp.log1p(spectral.spectrogram(enc.params, buf, enc.bins))
+
+
+def fit_spectrogram_normalizer(spec) -> gdata.Normalizer:
+    """Per-axis scaling of training maps ``(M, frames, bins, 6)``: the 1st and 99th percentiles of
+    each axis map go to -1 and 1."""
+    lo, hi = np.percentile(np.asarray(spec, np.float64), PERCENTILES, axis=(0, 1, 2))
+    return gdata.Normalizer(mean=jnp.asarray((lo + hi) / 2, jnp.float32),
+                            std=jnp.asarray(np.maximum((hi - lo) / 2, 1e-3), jnp.float32))
+
+
+def _inputs(model: ACPModel, hist, spec):
+    """Network inputs: the flat normalised observation history and the normalised maps."""
     o = model.obs_norm.normalize(hist)
-    o = o.reshape(o.shape[:-2] + (-1,))
-    return jnp.concatenate([o, wrench_features(buf, model.spec)], -1)
+    return o.reshape(o.shape[:-2] + (-1,)), model.spec_norm.normalize(spec)
+
+
+def training_buffer(stream, tick: int, length: int):
+    """The ``length`` control-rate samples up to and including ``tick`` of one episode's wrench
+    ``stream (ticks, 6)`` (tick 0 first), oldest first; before tick 0 the first sample repeats (the
+    executor's buffer starts filled with its first wrench)."""
+    idx = np.clip(np.arange(tick - length + 1, tick + 1), 0, None)
+    return stream[idx]
 
 
 def labels_from_demo(p, f, k_high, k_low, f_low, f_high):
@@ -99,6 +175,8 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> d
     c = cfg.acp
     H, h_o = int(cfg.policy.horizon), int(cfg.policy.obs_history)
     s = demos.stride
+    enc = wrench_encoding(c, ctx.task.control_dt)
+    stream, per_entry = demos.control_rate_wrench()
     hist_l, buf_l, act_l, ep_l = [], [], [], []
     for e in range(demos.n):
         p, q, f, obs = demos.tcp_pos[e], demos.tcp_quat[e], demos.wrench[e, :, :3], demos.obs[e]
@@ -106,39 +184,37 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> d
         T = p.shape[0]
         pad = lambda x: np.concatenate([x, np.repeat(x[-1:], H * s, 0)], 0)
         P, Q, VT, Kk = pad(p), pad(q), pad(vt), pad(k)
-        W = np.concatenate([np.repeat(demos.wrench[e, :1], BUF, 0), demos.wrench[e]], 0)
         for t in range(0, T, s):
             idx = t + np.arange(H) * s
             hist_l.append(np.stack([obs[max(0, t - j * s)] for j in reversed(range(h_o))]))
-            buf_l.append(W[t + 1:t + 1 + BUF])
+            buf_l.append(training_buffer(stream[e], t * per_entry, enc.buffer))
             act_l.append(actions(P[idx], Q[idx], VT[idx], Kk[idx], p[t], q[t]))
             ep_l.append(e)
-    hist, buf = np.stack(hist_l).astype(np.float32), np.stack(buf_l).astype(np.float32)
+    hist = np.stack(hist_l).astype(np.float32)
+    spec = np.asarray(jax.jit(functools.partial(log_spectrogram, enc))(np.stack(buf_l).astype(np.float32)))
     act, ep = np.stack(act_l).astype(np.float32), np.asarray(ep_l)
     val_ep = np.isin(ep, np.nonzero(emetrics.episode_split(demos.n, gdata.VAL_FRACTION, ctx.split_seed))[0])
     tr_i = ~val_ep
-    scaler = spectral.fit_minmax(wrench_features(jnp.asarray(buf[tr_i])))
     model = ACPModel(variables={}, obs_norm=gdata.fit_normalizer(hist[tr_i], 1),
-                     act_norm=gdata.fit_normalizer(act[tr_i], 1), spec=scaler, h_o=h_o, horizon=H,
-                     diffusion_steps=int(cfg.policy.diffusion_steps),
+                     act_norm=gdata.fit_normalizer(act[tr_i], 1), spec_norm=fit_spectrogram_normalizer(spec[tr_i]),
+                     enc=enc, h_o=h_o, horizon=H, diffusion_steps=int(cfg.policy.diffusion_steps),
                      sample_steps=int(cfg.policy.ddim_steps),
-                     down_dims=tuple(int(d) for d in cfg.policy.down_dims))
+                     down_dims=tuple(int(d) for d in cfg.policy.down_dims), wrench_embed=int(c.wrench_embed))
     sched = diffusion.cosine_schedule(model.diffusion_steps)
-    net = network(model.down_dims)
-    data = {"hist": hist, "buf": buf, "act": act}
+    net = network(model)
+    data = {"hist": hist, "spec": spec, "act": act}
 
     def loss_fn(variables, batch, key):
         z0 = model.act_norm.normalize(batch["act"])
         kk, ke = jax.random.split(key)
         k = jax.random.randint(kk, z0.shape[:1], 0, sched.num_steps)
         zk = diffusion.q_sample(sched, z0, k, jax.random.normal(ke, z0.shape))
-        pred = net.apply(variables, zk, k, _cond(model, batch["hist"], batch["buf"]))
+        pred = net.apply(variables, zk, k, *_inputs(model, batch["hist"], batch["spec"]))
         mse = jnp.mean((pred - z0) ** 2)
         return mse, {"mse": mse}
 
-    cond0 = _cond(model, jnp.asarray(hist[:1]), jnp.asarray(buf[:1]))
-    variables = nets.init_params(net, ctx.key_for("init-" + tag, train=True), jnp.zeros((1, H, ACT_DIM)), jnp.zeros(1, jnp.int32),
-                                 cond0)
+    variables = nets.init_params(net, ctx.key_for("init-" + tag, train=True), jnp.zeros((1, H, ACT_DIM)),
+                                 jnp.zeros(1, jnp.int32), *_inputs(model, jnp.asarray(hist[:1]), jnp.asarray(spec[:1])))
     ctx.log(f"  [train {tag}] {int(tr_i.sum())} train / {int(val_ep.sum())} val windows")
     take = lambda m: {k: v[m] for k, v in data.items()}
     state, hist_tr = tr.train(loss_fn, variables, take(tr_i), train_cfg, val_data=take(val_ep) if val_ep.any() else None,
@@ -150,27 +226,48 @@ def train_on_demos(ctx, demos, train_cfg: tr.TrainConfig, tag: str = "acp") -> d
 
 def save(path, model: ACPModel) -> None:
     meta = {"h_o": model.h_o, "horizon": model.horizon, "diffusion_steps": model.diffusion_steps,
-            "sample_steps": model.sample_steps, "down_dims": list(model.down_dims)}
+            "sample_steps": model.sample_steps, "down_dims": list(model.down_dims),
+            "wrench_embed": model.wrench_embed,
+            "wrench_encoding": [model.enc.window, model.enc.hop, model.enc.frames, model.enc.bins]}
     tree = {"variables": model.variables, "obs_mean": model.obs_norm.mean, "obs_std": model.obs_norm.std,
-            "act_mean": model.act_norm.mean, "act_std": model.act_norm.std, "spec_lo": model.spec.lo,
-            "spec_hi": model.spec.hi}
+            "act_mean": model.act_norm.mean, "act_std": model.act_norm.std, "spec_mean": model.spec_norm.mean,
+            "spec_std": model.spec_norm.std}
     checkpoints.save(path, tree, meta)
 
 
 def load(path) -> ACPModel:
     raw, meta = checkpoints.restore(path)
+    if "wrench_encoding" not in meta:
+        raise ValueError(f"{path}: an ACP policy saved before the wrench spectrogram (50 Hz STFT features); "
+                         "retrain it (its network's inputs differ)")
     f = lambda x: jnp.asarray(x, jnp.float32)
+    window, hop, frames, bins = (int(v) for v in meta["wrench_encoding"])
     variables = jax.tree_util.tree_map(f, raw["variables"])
     return ACPModel(variables=variables, obs_norm=gdata.Normalizer(f(raw["obs_mean"]), f(raw["obs_std"])),
                     act_norm=gdata.Normalizer(f(raw["act_mean"]), f(raw["act_std"])),
-                    spec=spectral.MinMax(lo=f(raw["spec_lo"]), hi=f(raw["spec_hi"])), h_o=int(meta["h_o"]),
+                    spec_norm=gdata.Normalizer(f(raw["spec_mean"]), f(raw["spec_std"])),
+                    enc=WrenchEncoding(window=window, hop=hop, frames=frames, bins=bins), h_o=int(meta["h_o"]),
                     horizon=int(meta["horizon"]), diffusion_steps=int(meta["diffusion_steps"]),
-                    sample_steps=int(meta["sample_steps"]), down_dims=tuple(meta["down_dims"]))
+                    sample_steps=int(meta["sample_steps"]), down_dims=tuple(meta["down_dims"]),
+                    wrench_embed=int(meta["wrench_embed"]))
+
+
+def push_wrench(buf, tick, wrench):
+    """The ring buffer ``buf (L, 6)`` with control tick ``tick``'s wrench written at row ``tick % L``;
+    at tick 0 every row holds it (the history before the episode is its first sample)."""
+    L = buf.shape[0]
+    return jnp.where(tick == 0, jnp.broadcast_to(wrench, buf.shape), buf.at[tick % L].set(wrench))
+
+
+def ordered_buffer(buf, tick):
+    """The ring buffer ``buf (L, 6)`` oldest first, ending at the tick ``tick`` just written."""
+    return jnp.roll(buf, -(tick % buf.shape[0] + 1), axis=0)
 
 
 @struct.dataclass
 class ACPState:
-    """Executor state: tick counter, obs history, wrench buffer, the executed part of the current
+    """Executor state: tick counter, obs history, wrench ring buffer ``buf (enc.buffer, 6)`` at the
+    control rate (tick ``i`` at row ``i % enc.buffer``), the executed part of the current
     chunk (``execute + 1`` samples of reference position ``p``, orientation ``q``, virtual target
     ``vt`` and stiffness ``k``) and the segment ``seg`` of it being executed, compliance axis."""
 
@@ -201,7 +298,7 @@ def make_executor(model: ACPModel, c, k_rot: float, task, clip_stiffness: bool =
     def init():
         n = execute + 1
         return ACPState(tick=jnp.asarray(0, jnp.int32), frame=jnp.asarray(0, jnp.int32),
-                        hist=jnp.zeros((model.h_o, obs_dim)), buf=jnp.zeros((BUF, 6)), p=jnp.zeros((n, 3)),
+                        hist=jnp.zeros((model.h_o, obs_dim)), buf=jnp.zeros((model.enc.buffer, 6)), p=jnp.zeros((n, 3)),
                         q=jnp.broadcast_to(jnp.array([1.0, 0, 0, 0]), (n, 4)), vt=jnp.zeros((n, 3)),
                         k=jnp.full((n,), k_high), seg=jnp.asarray(0, jnp.int32),
                         axis=jnp.array([0.0, 0.0, 1.0]), started=jnp.asarray(False), rejected=jnp.asarray(0, jnp.int32))
@@ -221,11 +318,12 @@ def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range, exe
         j = s.frame % execute
         pb = jnp.where(s.started, s.p[-1], obs.robot.tcp_pos)
         qb = jnp.where(s.started, s.q[-1], obs.robot.tcp_quat)
-        cond = _cond(model, hist, s.buf)
-        net = network(model.down_dims)
+        net = network(model)
+        cond = net.apply(model.variables, *_inputs(model, hist, log_spectrogram(model.enc, ordered_buffer(s.buf, s.tick))),
+                         method=ACPNetwork.encode)
 
         def x0_fn(z, k):
-            return net.apply(model.variables, z, k, cond)
+            return net.apply(model.variables, z, k, cond, method=ACPNetwork.denoise)
 
         z = diffusion.sample(x0_fn, diffusion.cosine_schedule(model.diffusion_steps),
                              jax.random.normal(key, (model.horizon, ACT_DIM)),
@@ -249,8 +347,7 @@ def _executor_step(task, k_rot, k_high, max_pos_step, max_rot_step, k_range, exe
 
     def executor_fn(model: ACPModel, s: ACPState, plan, obs, wrench, t_plan, key):
         del plan
-        buf = jnp.where(s.tick % LOG_EVERY == 0, jnp.concatenate([s.buf[1:], wrench[None]], 0), s.buf)
-        s = s.replace(buf=jnp.where(s.tick == 0, jnp.broadcast_to(wrench, s.buf.shape), buf))
+        s = s.replace(buf=push_wrench(s.buf, s.tick, wrench))
         s = jax.lax.cond(t_plan == 0.0, lambda st: replan(model, st, obs, key), lambda st: st, s)
         w = jnp.clip(t_plan / task.policy_dt, 0.0, 1.0)
         lerp = lambda x: x[s.seg] + w * (x[s.seg + 1] - x[s.seg])

@@ -116,6 +116,13 @@ class ACPConfig:
     k_low: float = 200.0          # N/m, lowest predicted stiffness
     max_pos_step: float = 0.03    # m, safety filter (GIPD Sec. IV-C)
     max_rot_step: float = 0.524   # rad, safety filter
+    # wrench spectrogram (GIPD Sec. IV-C: a 73 ms STFT window, 55 ms hop, 6 x 30 x 18 input at 1 kHz),
+    # computed from the control-rate wrench; bins above the control rate's Nyquist do not exist
+    wrench_window_s: float = 0.073
+    wrench_hop_s: float = 0.055
+    wrench_frames: int = 18
+    wrench_bins: int = 30
+    wrench_embed: int = 64        # features of the spectrogram encoder (a small CNN)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,10 @@ class Episodes:
       (for clips; None otherwise); nominal_pos (E, T, 3) m and direction (E, T, 3) the executor's
       nominal position ``p0`` and interaction direction ``n`` (GIPD and DP: eq. 20, so
       ``ref_pos - nominal_pos`` is the correction ``rho n``; ACP: its reference pose and compliance
-      axis; None where the executor logs neither, as the demonstrations' expert).
+      axis; None where the executor logs neither, as the demonstrations' expert); wrench_ticks
+      (E, T, LOG_EVERY, 6) the sensed wrench of the control ticks ending at each entry's tick (oldest
+      first; the entry's own ``wrench`` is the last), logged by the demonstrator for ACP's
+      control-rate spectrogram (None otherwise).
     """
 
     tcp_pos: np.ndarray
@@ -60,6 +63,7 @@ class Episodes:
     qpos: np.ndarray | None = None
     nominal_pos: np.ndarray | None = None
     direction: np.ndarray | None = None
+    wrench_ticks: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -69,6 +73,15 @@ class Episodes:
         """Policy-rate frames ``(E, T // stride, ...)`` of a log-rate array (the first entry of each
         policy step, when the policy was called)."""
         return x[:, ::self.stride]
+
+    def control_rate_wrench(self) -> tuple[np.ndarray, int]:
+        """``(stream (E, 1 + (T - 1) k, 6), k)``: the sensed wrench at every control tick from tick 0
+        to the last entry's, and ``k`` ticks per log entry (entry ``t`` is tick ``t k``)."""
+        if self.wrench_ticks is None:
+            raise ValueError("these episodes log no control-rate wrench (Episodes.wrench_ticks is None): "
+                             "the demonstrations were recorded before it was logged; rerun the demos stage")
+        E, T, k = self.wrench_ticks.shape[:3]
+        return self.wrench_ticks.reshape(E, T * k, -1)[:, k - 1:], k
 
     def take(self, idx) -> "Episodes":
         """Episodes ``idx`` (indices or boolean mask)."""
@@ -138,4 +151,5 @@ def from_rollout(result, log_dt: float, stride: int) -> Episodes:
                     success=a(result.success).astype(bool), failed=a(result.failed).astype(bool),
                     reason=a(result.reason).astype(np.int32), gate=get("gate"), rho=get("rho"),
                     A=get("A"), Z=get("Z"), log_dt=float(log_dt), stride=int(stride),
-                    qpos=None if lg.qpos is None else a(lg.qpos), nominal_pos=opt("p0"), direction=opt("n"))
+                    qpos=None if lg.qpos is None else a(lg.qpos), nominal_pos=opt("p0"), direction=opt("n"),
+                    wrench_ticks=opt("wrench_ticks"))

@@ -164,15 +164,21 @@ class Context:
 # ------------------------------------------------------------------------------------------------
 def expert_policy(ctx: Context, condition: str, physics):
     """(policy_fn, policy_state0, executor_fn, executor_state0) of the task's privileged scripted
-    expert (the demonstrator) on these worlds."""
+    expert (the demonstrator) on these worlds. It also logs the wrench of every control tick
+    (``aux["wrench_ticks"]``: the last ``LOG_EVERY`` ticks at each log entry), the stream ACP's
+    spectrogram is cut from."""
     expert = experts.get_expert(ctx.task)
     be = ctx.backend(condition)
-    obs0 = be.observe(be.reset(sharding.shard_worlds(physics, ctx.mesh, int(physics.qpos0.shape[0]))))
+    B = int(physics.qpos0.shape[0])
+    obs0 = be.observe(be.reset(sharding.shard_worlds(physics, ctx.mesh, B)))
 
     def executor_fn(es, plan, obs, wrench, t_plan, key):
-        return expert.step(es, obs, wrench)
+        state, ticks = es
+        ticks = jnp.concatenate([ticks[1:], wrench[None]], 0)
+        state, ref = expert.step(state, obs, wrench)
+        return (state, ticks), ref, {"wrench_ticks": ticks}
 
-    return hold, jnp.zeros((physics.qpos0.shape[0],)), executor_fn, jax.vmap(expert.init)(obs0)
+    return hold, jnp.zeros((B,)), executor_fn, (jax.vmap(expert.init)(obs0), jnp.zeros((B, LOG_EVERY, 6)))
 
 
 def stage_demos(ctx: Context) -> dict:
