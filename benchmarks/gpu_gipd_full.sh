@@ -25,11 +25,12 @@ if [ -n "${RESTORE:-}" ] && [ ! -d $runs/gipd_boxflip ]; then
   tar xzf "$RESTORE" -C $runs && echo "[gpu_gipd_full] restored $RESTORE" >> "$out/gipd_full.log"
 fi
 nvidia-smi -L >> "$out/gipd_full.log" 2>&1
-if [ -n "${RESUME:-}" ]; then how="--resume latest"; else how="${ARGS:-}"; fi
+# A resumed run keeps its saved config (ARGS' overrides included): no --config then.
+if [ -n "${RESUME:-}" ]; then how="--resume latest"; else how="--config full ${ARGS:-}"; fi
 t0=$(date +%s)
 if [ -n "${PARALLEL:-}" ]; then
   for m in gipd acp dp; do
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout "${2:-420}" python experiments/gipd_boxflip.py --config full \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout "${2:-420}" python experiments/gipd_boxflip.py \
       --out $runs/$m $how "eval.methods=[$m]" >> "$out/gipd_full_$m.log" 2>&1 &
   done
   wait
@@ -40,7 +41,7 @@ if [ -n "${PARALLEL:-}" ]; then
   echo "[gpu_gipd_full] merge rc=$? wall=$(( $(date +%s) - t0 )) s" >> "$out/gipd_full.log"
   pack=$(for d in $mine $run; do echo "${d#$runs/}"; done)
 else
-  timeout "${2:-420}" python experiments/gipd_boxflip.py --config full --out $runs $how >> "$out/gipd_full.log" 2>&1
+  timeout "${2:-420}" python experiments/gipd_boxflip.py --out $runs $how >> "$out/gipd_full.log" 2>&1
   echo "[gpu_gipd_full] pipeline rc=$? wall=$(( $(date +%s) - t0 )) s" >> "$out/gipd_full.log"
   run=$(ls -d $runs/gipd_boxflip/* | tail -1)
   pack="gipd_boxflip/$(basename "$run")"
