@@ -83,6 +83,18 @@ def test_spectrogram_normalizer_maps_percentiles_to_unit():
         np.testing.assert_allclose(np.percentile(z[..., c], [1, 99]), [-1, 1], atol=1e-4)
 
 
+def test_spectrogram_normalizer_does_not_amplify_a_silent_axis():
+    """An axis near zero in training (a point finger's torques) is scaled like the widest axis'
+    5%, so a small signal there stays a small input instead of growing by the inverse of its noise."""
+    rng = np.random.default_rng(4)
+    spec = rng.gamma(2.0, size=(50, 4, 5, 6))
+    spec[..., 3] = 1e-5 * rng.random((50, 4, 5))                       # silent in training
+    norm = acp.fit_spectrogram_normalizer(spec)
+    widest = (np.percentile(spec[..., 0], 99) - np.percentile(spec[..., 0], 1)) / 2
+    np.testing.assert_allclose(float(norm.std[3]), acp.MIN_SCALE * widest, rtol=0.2)
+    assert abs(float(norm.normalize(jnp.full((6,), 0.01))[3])) < 1.0      # was ~2e3 with a 1e-5 scale
+
+
 def test_spectrogram_encoder_shapes_and_batch_independence():
     enc = nets.SpectrogramEncoder(out_dim=8)
     x = jax.random.normal(jax.random.PRNGKey(0), (3, 18, 19, 6))

@@ -49,6 +49,7 @@ from cmpjax.sim.rollout import ParamFn
 
 ACT_DIM = 10
 PERCENTILES = (1.0, 99.0)     # of each axis map over the training windows -> [-1, 1]
+MIN_SCALE = 0.05              # an axis map's scale is at least this share of the widest axis'
 
 
 @struct.dataclass
@@ -133,10 +134,14 @@ def log_spectrogram(enc: WrenchEncoding, buf):
 
 def fit_spectrogram_normalizer(spec) -> gdata.Normalizer:
     """Per-axis scaling of training maps ``(M, frames, bins, 6)``: the 1st and 99th percentiles of
-    each axis map go to -1 and 1."""
+    each axis map go to -1 and 1, with each axis' half-range at least ``MIN_SCALE`` of the widest
+    axis'. Without that floor an axis that is nearly silent in the demonstrations (the tool's
+    torques: 1e-4 N m at the 99th percentile on BoxFlip) would scale its noise by 1e3, and a
+    condition that moves it (the heavy box: 7e-3 N m) would reach the network as inputs near 100."""
     lo, hi = np.percentile(np.asarray(spec, np.float64), PERCENTILES, axis=(0, 1, 2))
-    return gdata.Normalizer(mean=jnp.asarray((lo + hi) / 2, jnp.float32),
-                            std=jnp.asarray(np.maximum((hi - lo) / 2, 1e-3), jnp.float32))
+    half = (hi - lo) / 2
+    half = np.maximum(half, max(MIN_SCALE * half.max(), 1e-3))
+    return gdata.Normalizer(mean=jnp.asarray((lo + hi) / 2, jnp.float32), std=jnp.asarray(half, jnp.float32))
 
 
 def _inputs(model: ACPModel, hist, spec):
