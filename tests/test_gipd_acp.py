@@ -92,7 +92,7 @@ def test_spectrogram_normalizer_does_not_amplify_a_silent_axis():
     norm = acp.fit_spectrogram_normalizer(spec)
     widest = (np.percentile(spec[..., 0], 99) - np.percentile(spec[..., 0], 1)) / 2
     np.testing.assert_allclose(float(norm.std[3]), acp.MIN_SCALE * widest, rtol=0.2)
-    assert abs(float(norm.normalize(jnp.full((6,), 0.01))[3])) < 1.0      # was ~2e3 with a 1e-5 scale
+    assert abs(float(norm.normalize(jnp.full((6,), 0.01))[3])) < 1.0      # ~10 with a 1e-3 floor
 
 
 def test_spectrogram_encoder_shapes_and_batch_independence():
