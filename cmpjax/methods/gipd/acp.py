@@ -15,7 +15,8 @@ history) of the lowest 30 bins per axis, percentile-normalised per axis map on t
 Here the control rate is 500 Hz, so a window has 36 samples and 19 bins below Nyquist: the encoder
 input is ``6 x 19 x 18`` (:class:`WrenchEncoding`). Reconstruction, where the paper is silent:
 log(1 + magnitude) maps with a Blackman-Harris window (:func:`cmpjax.learn.spectral.spectrogram`),
-each axis map scaled so that its 1st and 99th training percentiles go to -1 and 1, and a small CNN
+each axis map scaled so that its 1st and 99th training percentiles go to -1 and 1 (a scale of at
+least 5% of the widest axis', :func:`fit_spectrogram_normalizer`), and a small CNN
 (:class:`cmpjax.learn.nets.SpectrogramEncoder`) trained with the denoiser in place of ACP's ResNet.
 Training windows take their wrench from the demonstrator's control-rate log
 (``Episodes.wrench_ticks``), the executor keeps the same samples in a ring buffer. Labels follow
