@@ -44,8 +44,8 @@ def test_encoding_at_500_hz_is_the_papers_window_and_hop():
 
 @pytest.mark.parametrize("tick", [0, 3, 27, 511, 512, 1300])
 def test_executor_buffer_equals_the_training_window(tick):
-    """The ring buffer after ``tick + 1`` pushes, read oldest first, is ``training_buffer`` of the
-    same stream at that tick (before tick 0: the first sample repeated)."""
+    """The ring buffer (zeros at the start) after ``tick + 1`` pushes, read oldest first, is
+    ``training_buffer`` of the same stream at that tick (before tick 0: the first sample repeated)."""
     L = 64
     stream = np.random.default_rng(1).normal(size=(tick + 1, 6)).astype(np.float32)
     buf = jnp.zeros((L, 6))

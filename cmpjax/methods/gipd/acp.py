@@ -259,15 +259,19 @@ def load(path) -> ACPModel:
 
 
 def push_wrench(buf, tick, wrench):
-    """The ring buffer ``buf (L, 6)`` with control tick ``tick``'s wrench written at row ``tick % L``;
-    at tick 0 every row holds it (the history before the episode is its first sample)."""
-    L = buf.shape[0]
-    return jnp.where(tick == 0, jnp.broadcast_to(wrench, buf.shape), buf.at[tick % L].set(wrench))
+    """The ring buffer ``buf (L, 6)`` with control tick ``tick``'s wrench written at row ``tick % L``
+    (one row per tick: the executor calls this every control tick)."""
+    return buf.at[tick % buf.shape[0]].set(wrench)
 
 
 def ordered_buffer(buf, tick):
-    """The ring buffer ``buf (L, 6)`` oldest first, ending at the tick ``tick`` just written."""
-    return jnp.roll(buf, -(tick % buf.shape[0] + 1), axis=0)
+    """The ring buffer ``buf (L, 6)`` oldest first, ending at the tick ``tick`` just written; the
+    rows before the episode's first tick hold that first sample (row 0 while ``tick < L``), as
+    :func:`training_buffer` pads. Called at replanning only."""
+    L = buf.shape[0]
+    ordered = jnp.roll(buf, -(tick % L + 1), axis=0)
+    before_start = tick - L + 1 + jnp.arange(L) < 0
+    return jnp.where(before_start[:, None], buf[0], ordered)
 
 
 @struct.dataclass
