@@ -1,5 +1,5 @@
 """The GIPD diagnostics in benchmarks/ (measure_gipd_correction, choose_gipd_executor,
-measure_lego_alignment, measure_gipd_position_error) against hand-built episodes whose answers
+measure_lego_alignment, measure_gipd_position_error, measure_object_reliance) against hand-built episodes whose answers
 are known by construction."""
 import numpy as np
 import pytest
@@ -103,3 +103,25 @@ def test_position_errors_measure_the_rotation_angle():
     e = mod.position_errors(p, p, {"step_1": 1, "step_8": 8}, pred_q, target_q)
     assert e["step_1"]["rotation_median_deg"] == 0.0
     assert e["step_8"]["rotation_median_deg"] == 10.0 and e["step_8"]["rotation_p90_deg"] == 10.0
+
+
+def test_object_reliance_counterfactuals_and_distances():
+    """The counterfactual histories swap exactly one block of channels; the plan distances are the
+    largest position gap (mm) and the mean angle between the directions (deg)."""
+    from types import SimpleNamespace as NS
+    mod = load_script("benchmarks", "measure_object_reliance")
+    obs = np.arange(2 * 3 * 9, dtype=np.float32).reshape(2, 3, 9)
+    first = -np.ones((2, 9), np.float32)
+    obj = mod.counterfactual_obs(obs, first, "object")
+    rob = mod.counterfactual_obs(obs, first, "robot")
+    assert np.array_equal(obj[..., :7], obs[..., :7]) and np.all(obj[..., 7:] == -1)
+    assert np.array_equal(rob[..., 7:], obs[..., 7:]) and np.all(rob[..., :7] == -1)
+    p = np.zeros((1, 4, 3)); n = np.broadcast_to([0.0, 0.0, 1.0], (1, 4, 3))
+    p2 = p.copy(); p2[0, 2, 0] = 0.003                        # 3 mm at one step
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    n2 = np.array(n); n2[0, :2] = [s_, 0.0, c]                  # 30 deg on half the steps
+    dp, dn = mod.plan_distance(NS(p=p, n=n), NS(p=p2, n=n2))
+    np.testing.assert_allclose(dp, [3.0], rtol=1e-6)
+    np.testing.assert_allclose(dn, [15.0], rtol=1e-4)
+    rows = mod.summarise(np.array([0.0, 0.5]), np.array([1.0, 2.0]), {"x": (np.array([1.0, 3.0]), np.array([0.0, 4.0]))})
+    assert [r["windows"] for r in rows] == [1, 1] and rows[1]["x"]["dp_mm_median"] == 3.0
