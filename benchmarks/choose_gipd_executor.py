@@ -62,10 +62,7 @@ def main(argv=None) -> dict:
     for v in args.values:
         c = dataclasses.replace(cfg, executor=dataclasses.replace(cfg.executor, **{args.key: v}))
         ctx = pipeline.Context(c, args.run_dir, lambda m: None)
-        physics = ctx.task.sample_physics(ctx.key_for("select-nominal"), n, "nominal")
-        fn, ps0, exec_fn, es0 = pipeline.method_policy(ctx, "gipd", n)
-        eps = ctx.run("nominal", physics, fn, ps0, exec_fn, es0, label=f"validate {args.key}={v}",
-                      key_name="select gipd")
+        eps = pipeline.validate(ctx, "gipd", "nominal", n, label=f"validate {args.key}={v}")
         rho_max = float(ctx.exec_params.rho_max)
         out["candidates"].append({"value": v, **candidate_summary(eps, rho_max)})
     print(json.dumps(out))

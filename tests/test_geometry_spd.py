@@ -273,3 +273,36 @@ def test_floored_airm_distance_is_finite_for_a_near_singular_prediction(rng):
     assert np.isfinite(np.asarray(g)).all()
     good = _rand_spd(rng, 6).astype(np.float32)
     np.testing.assert_array_equal(spd.airm_distance_sq(good, B, eig_floor=floor), spd.airm_distance_sq(good, B))
+
+
+def test_ceiling_keeps_the_airm_distance_finite_for_a_huge_prediction(rng):
+    """float32, as in training: a prediction with eigenvalues 0.2, 1.8 and 3e7 (an untrained network
+    decoding from a perturbed chart) gives a finite distance and gradient with ``eig_ceil`` (NaN
+    without), near the float64 distance to its eigenvalue clip (the 3e7 entries' rounding, ~3 in
+    absolute terms, is all float32 knows of the small eigenvalues); below the ceiling nothing changes."""
+    B = _rand_spd(rng, 4).astype(np.float32)
+    V = np.linalg.qr(rng.normal(size=(4, 3, 3)))[0]
+    w = np.array([0.2, 1.8, 3e7])
+    A32 = jnp.asarray((V * w) @ np.swapaxes(V, -1, -2), jnp.float32)
+    lo, hi = 1e-3, 1e3
+    f = jax.jit(lambda a: spd.airm_distance_sq(a, B, eig_floor=lo, eig_ceil=hi))
+    got = np.asarray(f(A32))
+    A_clip = (V * np.clip(w, lo, hi)) @ np.swapaxes(V, -1, -2)
+    ref = np.array([np.sum(np.log(sl.eigh(b, a, eigvals_only=True)) ** 2) for a, b in zip(A_clip, B.astype(float))])
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, ref, rtol=0.2)
+    assert np.isfinite(np.asarray(jax.grad(lambda a: f(a).sum())(A32))).all()
+    good = jnp.asarray(_rand_spd(rng, 4), jnp.float32)
+    np.testing.assert_array_equal(spd.airm_distance_sq(good, B, eig_floor=lo, eig_ceil=hi),
+                                  spd.airm_distance_sq(good, B, eig_floor=lo))
+    with pytest.raises(ValueError, match="eig_ceil needs eig_floor"):
+        spd.airm_distance_sq(good, B, eig_ceil=hi)
+
+
+def test_clip_spd_of_a_huge_float32_matrix_stays_in_range(rng):
+    """One eigendecomposition: clipping eigenvalues (0.2, 1.8, 3e7) to [1e-3, 1e3] in float32 gives
+    eigenvalues in the range (numpy, float64), where a floor-then-ceiling projection gave -0.8."""
+    V = np.linalg.qr(rng.normal(size=(8, 3, 3)))[0]
+    K = jnp.asarray((V * np.array([0.2, 1.8, 3e7])) @ np.swapaxes(V, -1, -2), jnp.float32)
+    lam = np.linalg.eigvalsh(np.asarray(jax.jit(spd.clip_spd)(K, 1e-3, 1e3), np.float64))
+    assert lam.min() >= 1e-3 * (1 - 1e-3) and lam.max() <= 1e3 * (1 + 1e-5)

@@ -155,6 +155,21 @@ def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
         mod.main([str(run_dir), "--steps", "7"])
 
 
+def test_validation_worlds_reproduce_the_checkpoint_selection(run_dir):
+    """benchmarks/validate_gipd_policies.py: the saved GIPD policy on the nominal validation worlds
+    scores what its checkpoint selection recorded (same worlds, same rollout noise), and the
+    challenging condition's validation worlds run too (their own key, never the evaluation's)."""
+    mod = load_script("benchmarks", "validate_gipd_policies")
+    out = mod.main([str(run_dir), "--n", "2"])
+    m = json.loads((run_dir / "metrics.json").read_text())
+    row = out["runs"][0]
+    assert row["gipd_nominal"]["successes"] == m["select"]["gipd"]["best"]
+    assert sum(row["gipd_heavy"]["outcomes"].values()) == 2
+    assert out["totals"]["gipd_nominal"] == f"{m['select']['gipd']['best']}/2"
+    with pytest.raises(SystemExit, match="no trained"):
+        mod.main([str(run_dir), "--methods", "nope"])
+
+
 def test_resume_reuses_stages(run_dir, capsys):
     before = json.loads((run_dir / "stages.json").read_text())
     experiment.main("boxflip", ["--resume", str(run_dir)])

@@ -70,6 +70,37 @@ def test_training_lowers_loss_and_validates():
     assert any("ETA" in l and "step 20/100" in l for l in lines)
 
 
+def test_non_finite_steps_are_skipped_and_a_dead_run_raises():
+    """A minibatch holding a NaN target skips its update (weights, EMA and optimiser as before it)
+    while the other steps train as usual; data that are NaN everywhere raise a named error."""
+    data, w = _linreg(256)
+    bad = {"x": data["x"], "y": data["y"].copy()}
+    bad["y"][7] = np.nan                                        # one example: one minibatch per epoch
+    lines = []
+    state, hist = tr.train(_loss, P0, bad, CFG, log=lines.append)
+    skipped = sum(h["skipped"] * 20 for h in hist["train"])
+    assert round(skipped) == CFG.steps // (256 // 32)           # one batch of each 8-batch epoch
+    assert np.isfinite(np.asarray(state.params["w"])).all() and np.isfinite(np.asarray(state.ema_params["w"])).all()
+    np.testing.assert_allclose(state.params["w"], w, atol=0.05)
+    assert all(np.isfinite(h["loss"]) for h in hist["train"])
+    assert any("non-finite steps skipped" in l for l in lines)
+    step = tr.make_train_step(_loss, CFG, 256)
+    s0 = tr.init_state(P0, CFG)
+    for _ in range(8):                                          # find the poisoned batch of epoch 0
+        s1, m = step(s0, jax.tree_util.tree_map(jnp.asarray, bad))
+        if float(m["skipped"]):
+            assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves((s0.params, s0.ema_params, s0.opt_state)),
+                                                              jax.tree_util.tree_leaves((s1.params, s1.ema_params, s1.opt_state))))
+            assert int(s1.step) == int(s0.step) + 1
+            break
+        s0 = s1
+    else:
+        raise AssertionError("no skipped step in the first epoch")
+    dead = {"x": data["x"], "y": np.full_like(data["y"], np.nan)}
+    with pytest.raises(FloatingPointError, match="every step from 1 to 20"):
+        tr.train(_loss, P0, dead, CFG, log=None)
+
+
 def test_deterministic_and_resumes_exactly(tmp_path):
     data, _ = _linreg()
     ref, _ = tr.train(_loss, P0, data, CFG, log=None)

@@ -482,25 +482,35 @@ def log_at(base, K) -> jnp.ndarray:
     return _congruence(Bh, _logm(_congruence(Bih, K)))
 
 
-def airm_distance_sq(A, B, eig_floor: float | None = None) -> jnp.ndarray:
+def airm_distance_sq(A, B, eig_floor: float | None = None, eig_ceil: float | None = None) -> jnp.ndarray:
     """Squared AIRM distance ``||logm(A^(-1/2) B A^(-1/2))||_F^2`` (GIPD eq. 17), shape ``(...)``.
 
     Dimensionless (log of eigenvalue ratios); symmetric in A, B and invariant under
     ``A, B -> W A W^T, W B W^T``. Gradient finite at ``A == B`` (repeated eigenvalue 1).
 
-    ``eig_floor`` (same units as A; for a loss whose ``A`` is a prediction and ``B`` a well-conditioned
-    target): where A's smallest eigenvalue is below it, A is first projected onto eigenvalues
-    ``>= eig_floor`` (:func:`project_spd`) and the distance is taken from B's side, so a
-    near-singular A gives a large finite value and a finite gradient instead of the NaN of
-    ``A^(-1/2)`` in float32; elsewhere the value is exactly the plain one.
+    ``eig_floor`` and ``eig_ceil`` (same units as A; for a loss whose ``A`` is a prediction and ``B``
+    a well-conditioned target): where A's smallest eigenvalue is below the floor or its largest
+    above the ceiling, A is first moved into ``[eig_floor, eig_ceil]`` (:func:`project_spd`,
+    :func:`clip_spd`) and the distance is taken from B's side, so a near-singular or a huge A gives
+    a large finite value and a finite gradient instead of the NaN that ``A^(-1/2)`` gives in float32
+    (the closed-form eigenvalues' error is ``~eps |A|``, so with eigenvalues 0.2 and 3e7 the small
+    one is lost); elsewhere the value is exactly the plain one. The ceiling needs the floor.
     """
     A, B = _sym("A", A), _sym("B", B)
     if eig_floor is None:
+        if eig_ceil is not None:
+            raise ValueError("airm_distance_sq: eig_ceil needs eig_floor")
         return _airm_sq(A, B)
-    bad = jax.lax.stop_gradient(~(eigvalsh3(A)[..., 0] >= eig_floor))
+    lam = eigvalsh3(A)
+    bad = ~(lam[..., 0] >= eig_floor)
+    if eig_ceil is not None:
+        bad = bad | ~(lam[..., -1] <= eig_ceil)
+    bad = jax.lax.stop_gradient(bad)
     m = bad[..., None, None]
     plain = _airm_sq(jnp.where(m, B, A), B)                           # 0 where bad (safe inputs)
-    robust = _airm_sq(B, project_spd(jnp.where(m, A, B), eig_floor))
+    A_bad = jnp.where(m, A, B)
+    moved = project_spd(A_bad, eig_floor) if eig_ceil is None else clip_spd(A_bad, eig_floor, eig_ceil)
+    robust = _airm_sq(B, moved)
     return jnp.where(bad, robust, plain)
 
 
@@ -574,10 +584,36 @@ def clip_spd(K, eig_lo, eig_hi) -> jnp.ndarray:
     eigenvectors kept (a stiffness bounded to a range, its principal axes unchanged).
 
     ``K`` ``(..., 3, 3)`` is symmetrised; ``0 < eig_lo <= eig_hi`` (same units as K; traced scalars
-    or broadcast ``(...)`` allowed). Computed as :func:`project_spd` to the floor, then the mirrored
-    projection ``hi I - P(hi I - K)`` to the ceiling (same eigenvectors). Non-finite input stays
-    non-finite. Differentiable (gradient 0 through clipped eigenvalues).
+    or broadcast ``(...)`` allowed). One eigendecomposition, so the result's eigenvalues lie in the
+    range up to ``~eps eig_hi`` however large ``K`` is (a floor projection followed by a ceiling
+    one carries the first step's error ``eps |K|`` into the second: in float32 a ``K`` with
+    eigenvalues 0.2 and 3e7 clipped to [1e-3, 1e3] came out with an eigenvalue of -0.8).
+    Non-finite input stays non-finite. Differentiable (Daleckii-Krein; gradient 0 through clipped
+    eigenvalues).
     """
-    S = project_spd(K, eig_lo)
-    ceil = jnp.asarray(eig_hi, S.dtype)[..., None, None] * jnp.eye(3, dtype=S.dtype)
-    return ceil - _relu_m(ceil - S)
+    S = _sym("K", K)
+    return _clip_m(S, jnp.asarray(eig_lo, S.dtype), jnp.asarray(eig_hi, S.dtype))
+
+
+@jax.custom_jvp
+def _clip_m(S, lo, hi):
+    """``V clip(L, lo, hi) V^T`` (``lo, hi`` broadcast ``(...)``), Daleckii-Krein tangents in ``S``
+    and the clipped eigenvalues' tangents in ``lo, hi``."""
+    w, V = eigh3(S)
+    return _reconstruct(V, jnp.clip(w, lo[..., None], hi[..., None]))
+
+
+@_clip_m.defjvp
+def _clip_m_jvp(primals, tangents):
+    (S, lo, hi), (dS, dlo, dhi) = primals, tangents
+    w, V = eigh3(S)
+    l1, h1 = lo[..., None], hi[..., None]
+    cw = jnp.clip(w, l1, h1)
+    a, b = w[..., :, None], w[..., None, :]
+    l2, h2 = l1[..., None], h1[..., None]
+    d = a - b
+    same = d == 0
+    quot = (jnp.clip(a, l2, h2) - jnp.clip(b, l2, h2)) / jnp.where(same, 1.0, d)
+    F = jnp.where(same, ((a > l2) & (a < h2)).astype(S.dtype), quot)
+    dw = (w <= l1) * jnp.asarray(dlo, S.dtype)[..., None] + (w >= h1) * jnp.asarray(dhi, S.dtype)[..., None]
+    return _reconstruct(V, cw), _dk(V, F, dS) + _reconstruct(V, dw)

@@ -125,7 +125,11 @@ def batch_indices(seed: int, step, num_examples: int, batch_size: int) -> jnp.nd
 def make_train_step(loss_fn: LossFn, cfg: TrainConfig, num_examples: int):
     """Jitted ``step(state, data) -> (state, metrics)`` for one minibatch drawn by :func:`batch_indices`.
 
-    ``metrics`` holds ``loss``, ``lr``, ``grad_norm`` and the loss's own metrics.
+    ``metrics`` holds ``loss``, ``lr``, ``grad_norm``, ``skipped`` and the loss's own metrics. A step
+    whose loss or gradient is not finite leaves the weights, EMA and optimiser state as they were
+    (``skipped = 1``; the step counter still advances, so minibatches and keys stay those of the
+    uninterrupted schedule): one bad minibatch (e.g. an untrained network's extreme stiffness)
+    does not turn every weight into NaN. :func:`train` raises when a whole logging window is skipped.
     """
     opt = make_optimizer(cfg)
     sched = lr_schedule(cfg)
@@ -143,8 +147,13 @@ def make_train_step(loss_fn: LossFn, cfg: TrainConfig, num_examples: int):
         s = state.step.astype(jnp.float32)
         decay = jnp.minimum(cfg.ema_decay, (1.0 + s) / (10.0 + s))
         ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params, params)
-        metrics = dict(aux, loss=loss, lr=sched(state.step), grad_norm=_tree_norm(grads))
-        return TrainState(step=state.step + 1, params=params, ema_params=ema, opt_state=opt_state), metrics
+        grad_norm = _tree_norm(grads)
+        ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+        metrics = dict(aux, loss=loss, lr=sched(state.step), grad_norm=grad_norm,
+                       skipped=(~ok).astype(jnp.float32))
+        return TrainState(step=state.step + 1, params=keep(params, state.params), ema_params=keep(ema, state.ema_params),
+                          opt_state=keep(opt_state, state.opt_state)), metrics
 
     return step
 
@@ -228,7 +237,16 @@ def train(loss_fn: LossFn, params, data, cfg: TrainConfig, *, val_data=None,
         done = s + 1
         last = done == cfg.steps
         if (cfg.log_every and done % cfg.log_every == 0) or last:
-            means = {k: float(np.mean([float(w[k]) for w in window])) for k in window[0]}
+            good = [w for w in window if float(w["skipped"]) == 0.0]
+            if not good:
+                raise FloatingPointError(
+                    f"training: every step from {done - len(window) + 1} to {done} had a non-finite loss or "
+                    f"gradient (loss {float(window[-1]['loss'])}); the weights are those of step "
+                    f"{done - len(window)}. Check the data (NaN or inf inputs or labels) and the loss "
+                    f"for this configuration")
+            skipped = len(window) - len(good)
+            means = {k: float(np.mean([float(w[k]) for w in good])) for k in window[0]}  # finite steps'
+            means["skipped"] = skipped / len(window)
             history["train"].append({"step": done, **means})
             window = []
             now = time.perf_counter()
@@ -236,7 +254,8 @@ def train(loss_fn: LossFn, params, data, cfg: TrainConfig, *, val_data=None,
             t_last, s_last = now, done
             if log:
                 log(f"step {done}/{cfg.steps} loss {means['loss']:.4g} lr {means['lr']:.2e} "
-                    f"{ms:.2f} ms/step ETA {_fmt_time(ms * (cfg.steps - done) / 1e3)}")
+                    f"{ms:.2f} ms/step ETA {_fmt_time(ms * (cfg.steps - done) / 1e3)}"
+                    + (f" ({skipped} non-finite steps skipped)" if skipped else ""))
         if evaluate is not None and ((cfg.eval_every and done % cfg.eval_every == 0) or last):
             vm = evaluate(state.ema_params, val_data)
             history["val"].append({"step": done, **vm})

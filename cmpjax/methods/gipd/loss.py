@@ -49,6 +49,11 @@ def direction_loss(n_hat, n, nu, gamma, eps=1e-6):
 # (the policy's k_ref: 1e-3 k_ref = 1.5 N/m at 1500 N/m); below it the prediction is floored there
 # (spd.airm_distance_sq): an untrained network's near-singular K otherwise gives NaN in float32.
 K_EIG_FLOOR = 1e-3
+# ... and the largest (1e3 k_ref = 1.5e6 N/m, 1000x any label): above it the prediction is clipped
+# there. An untrained network decoding from a perturbed chart (policy.boundary_noise) reached
+# eigenvalues of 3e7 beside 0.2, whose float32 AIRM distance is NaN. Float32 keeps a clipped
+# matrix SPD while eps * ceiling (1.2e-4) stays below the floor.
+K_EIG_CEIL = 1e3
 
 
 def geometric_terms(pred: GIPTrajectory, target: GIPTrajectory, nu, gamma, eps=1e-6) -> dict:
@@ -61,7 +66,7 @@ def geometric_terms(pred: GIPTrajectory, target: GIPTrajectory, nu, gamma, eps=1
     """
     L_p = jnp.mean(jnp.sum((pred.p - target.p) ** 2, axis=-1), axis=-1)
     L_R = jnp.mean(quat.distance(pred.q, target.q) ** 2, axis=-1)
-    L_K = jnp.mean(spd.airm_distance_sq(pred.K, target.K, eig_floor=K_EIG_FLOOR), axis=-1)
+    L_K = jnp.mean(spd.airm_distance_sq(pred.K, target.K, eig_floor=K_EIG_FLOOR, eig_ceil=K_EIG_CEIL), axis=-1)
     L_n = direction_loss(pred.n, target.n, nu, gamma, eps)
     return {"L_p": L_p, "L_R": L_R, "L_K": L_K, "L_n": L_n}
 

@@ -524,13 +524,10 @@ def stage_select(ctx: Context, method: str, restart: int = 0, incumbent: int | N
     model = load_method(ctx, method, restart)
     mgr = checkpoints.Manager(ctx.path(f"ckpt_{restart_tag(method, restart)}"), keep=None)
     steps = mgr.all_steps()[-n_cand:]
-    physics = ctx.task.sample_physics(ctx.key_for("select-nominal"), n, "nominal")
     scores, best = {}, None
     for s in steps:
         cand = checkpoint_model(model, mgr, s)
-        fn, ps0, exec_fn, es0 = method_policy(ctx, method, n, cand)
-        eps = ctx.run("nominal", physics, fn, ps0, exec_fn, es0, label=f"select {method} step {s}",
-                      key_name=f"select {method}")
+        eps = validate(ctx, method, "nominal", n, cand, label=f"select {method} step {s}")
         scores[s] = int(eps.success.sum())
         if best is None or scores[s] >= scores[best[0]]:
             best = (s, cand)
@@ -568,6 +565,17 @@ def train_and_select(ctx: Context, method: str, step: Callable[..., dict]) -> tu
         return train0, sel[0]
     chosen = max(i for i, r in enumerate(sel) if r["saved"])
     return train0, {**sel[chosen], "restarts": sel, "selected_restart": chosen}
+
+
+def validate(ctx: Context, method: str, condition: str, n: int, model=None, label: str | None = None) -> Episodes:
+    """A rollout on ``condition``'s validation worlds: the first ``n`` worlds of key
+    ``select-<condition>`` with the rollout noise of key ``select <method>`` (the checkpoint
+    selection's, :func:`stage_select`, for ``"nominal"``), never the evaluation worlds (key
+    ``eval-<condition>``, :func:`evaluate`). ``model`` defaults to the saved policy."""
+    physics = ctx.task.sample_physics(ctx.key_for(f"select-{condition}"), n, condition)
+    fn, ps0, exec_fn, es0 = method_policy(ctx, method, n, model)
+    return ctx.run(condition, physics, fn, ps0, exec_fn, es0, label=label or f"validate {method} {condition}",
+                   key_name=f"select {method}")
 
 
 def evaluate(ctx: Context, method: str, condition: str, n: int, model=None, log_qpos: bool = False) -> Episodes:
