@@ -105,17 +105,16 @@ def main(argv=None) -> dict:
     first = frames[ep, 0]
     b = gpolicy.chain_boundary(ds.boundary, policy.config.chain_rates)
     key = jax.random.PRNGKey(args.seed)
-    plan = lambda obs: gpolicy.jit_sample(policy, jnp.asarray(obs, jnp.float32), b, key,
-                                          tcp_p=ds.tcp_p, tcp_q=ds.tcp_q)
+    plan = lambda obs, bnd=b: gpolicy.jit_sample(policy, jnp.asarray(obs, jnp.float32), bnd, key,
+                                                 tcp_p=ds.tcp_p, tcp_q=ds.tcp_q)
     true = plan(ds.obs)
     obs = np.asarray(ds.obs)
     dists = {f"{w}_at_rest": plan_distance(true, plan(counterfactual_obs(obs, first, w)))
              for w in ("object", "robot")}
     if args.method == "gipd":
-        i0 = np.array([np.nonzero(ep == e)[0][np.argmin(start[ep == e])] for e in ep])
-        b0 = b.replace(K=b.K[i0], n=b.n[i0])
-        dists["chart_at_start"] = plan_distance(true, gpolicy.jit_sample(
-            policy, jnp.asarray(obs, jnp.float32), b0, key, tcp_p=ds.tcp_p, tcp_q=ds.tcp_q))
+        first_window = {e: np.flatnonzero(ep == e)[np.argmin(start[ep == e])] for e in np.unique(ep)}
+        i0 = np.array([first_window[e] for e in ep])
+        dists["chart_at_start"] = plan_distance(true, plan(obs, b.replace(K=b.K[i0], n=b.n[i0])))
     rise = (np.asarray(true.p)[:, -1, 2] - np.asarray(true.p)[:, 0, 2]) * 1e3
     out = {"run": os.path.abspath(args.run_dir), "task": cfg.task, "method": args.method,
            "windows": int(keep.sum()), "object_channels": f"obs[..., {ROBOT}:]",

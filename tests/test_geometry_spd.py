@@ -306,3 +306,11 @@ def test_clip_spd_of_a_huge_float32_matrix_stays_in_range(rng):
     K = jnp.asarray((V * np.array([0.2, 1.8, 3e7])) @ np.swapaxes(V, -1, -2), jnp.float32)
     lam = np.linalg.eigvalsh(np.asarray(jax.jit(spd.clip_spd)(K, 1e-3, 1e3), np.float64))
     assert lam.min() >= 1e-3 * (1 - 1e-3) and lam.max() <= 1e3 * (1 + 1e-5)
+
+
+def test_clip_spd_gradients_match_finite_differences(x64, rng):
+    """The Daleckii-Krein tangent in K and the clipped eigenvalues' tangents in the bounds, against
+    central finite differences (eigenvalues below, inside and above the range, well separated)."""
+    V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    K = jnp.asarray((V * np.array([0.1, 1.0, 9.0])) @ V.T)
+    check_grads(lambda k, lo, hi: spd.clip_spd(k, lo, hi), (K, 0.5, 4.0), order=1, modes=("fwd", "rev"), eps=1e-6)
