@@ -24,7 +24,9 @@ Same-run baselines (the bare engine, physics only, same scene and substeps):
 
 The ``mujoco`` backend runs once per ``--parallel`` kind: a thread pool (GIL-bound past a few
 threads), worker processes, and ``rollout`` (``mujoco.rollout`` substeps in C, then the observation
-pass; see ``cmpjax.sim.backends.mujoco``).
+pass; see ``cmpjax.sim.backends.mujoco``), and its closed loop once per ``--pipeline`` setting:
+plain, and pipelined (``sim.rollout(pipeline=True)``: one half of the batch steps while the other
+half's controls are computed), the pipelined row with ``ratio_pipelined_vs_plain``.
 """
 from __future__ import annotations
 
@@ -168,8 +170,9 @@ def _hold_policy(policy_state, obs, key):
     return policy_state, ()
 
 
-def control_ticks_per_s(backend, task, B, ticks) -> tuple[float, float, int]:
-    """(world control ticks/s, first-call seconds, ticks run): ``ticks`` rounded to whole policy steps."""
+def control_ticks_per_s(backend, task, B, ticks, pipeline=None) -> tuple[float, float, int]:
+    """(world control ticks/s, first-call seconds, ticks run): ``ticks`` rounded to whole policy
+    steps; ``pipeline`` as ``sim.rollout.rollout``'s (the C backend's halves overlapping)."""
     phys = _physics(task, B)
     ticks_per_policy = int(round(task.policy_dt / task.control_dt))
     duration = max(1, round(ticks / ticks_per_policy)) * task.policy_dt
@@ -182,7 +185,7 @@ def control_ticks_per_s(backend, task, B, ticks) -> tuple[float, float, int]:
     def go():
         return ro.rollout(backend, task, phys, _hold_policy, executor, key=jax.random.PRNGKey(0),
                           impedance_params=imp.impedance_params(task.robot_info, control_dt=task.control_dt),
-                          duration_s=duration, log_every=ticks_per_policy)
+                          duration_s=duration, log_every=ticks_per_policy, pipeline=pipeline)
 
     t = time.perf_counter()
     jax.block_until_ready(go())          # warm-up (compiles for these shapes)
@@ -223,6 +226,9 @@ def main():
     ap.add_argument("--threads", type=int, default=None, help="mujoco backend workers (default: all cores)")
     ap.add_argument("--parallel", default="thread,process,rollout",
                     help="comma list of the mujoco backend's worker kinds: thread, process, rollout (default all)")
+    ap.add_argument("--pipeline", default="off,on",
+                    help="comma list of the closed loop's pipelining on the mujoco backend (sim.rollout's "
+                         "pipeline=): off, on (even batches only); default both, each its own row")
     ap.add_argument("--device-note", default="", help='free text naming the machine, e.g. "2-core CPU, busy"')
     ap.add_argument("--engine-ticks", type=int, default=None,
                     help="world control ticks per bare-engine measurement (default: as --mujoco-ticks)")
@@ -249,6 +255,10 @@ def main():
                load_avg_start=os.getloadavg(), mujoco=mujoco.__version__, jax=jax.__version__,
                quick=args.quick, batches=batches, results=[], engine=[], baseline={})
     engine_ticks = args.engine_ticks or mujoco_ticks
+    choices = {"off": False, "on": True}
+    if not set(args.pipeline.split(",")) <= set(choices):
+        raise SystemExit(f"--pipeline takes a comma list of {sorted(choices)}, got {args.pipeline!r}")
+    pipes = [choices[v] for v in args.pipeline.split(",")]
     scenes = _scenes()
     if args.scenes:
         unknown = set(args.scenes.split(",")) - set(scenes)
@@ -285,19 +295,24 @@ def main():
                 else:
                     loop = loop_ticks
                 sps = physics_steps_per_s(be, task, B, max(2, min(phys_ticks, loop)))
-                tps, first, n_ticks = control_ticks_per_s(be, task, B, loop)
-                row = dict(scene=name, backend=kind, parallel=parallel, workers=getattr(be, "n_threads", None),
-                           compiler_options=getattr(be, "compiler_options", None),
-                           level_barriers=getattr(be, "level_barriers", None), batch=B, physics_steps_per_s=sps,
-                           control_ticks_per_s=tps, closed_loop_ticks=n_ticks, ratio_physics_vs_baseline=sps / base,
-                           closed_loop_first_call_s=first, substeps=task.physics_substeps,
-                           control_dt=task.control_dt)
-                if B in engine:
-                    row.update(ratio_closed_loop_vs_engine_rollout=tps / engine[B][0],
-                               ratio_closed_loop_vs_engine_threads=tps / engine[B][1],
-                               ratio_physics_vs_engine_rollout=sps / (engine[B][0] * task.physics_substeps))
-                out["results"].append(row)
-                print(json.dumps(row), file=sys.stderr, flush=True)   # progress (survives a time limit)
+                plain = None
+                for pipe in (pipes if kind == "mujoco" and B % 2 == 0 else [False]):
+                    tps, first, n_ticks = control_ticks_per_s(be, task, B, loop, pipeline=pipe)
+                    row = dict(scene=name, backend=kind, parallel=parallel, workers=getattr(be, "n_threads", None),
+                               pipeline=pipe, compiler_options=getattr(be, "compiler_options", None),
+                               level_barriers=getattr(be, "level_barriers", None), batch=B,
+                               physics_steps_per_s=sps, control_ticks_per_s=tps, closed_loop_ticks=n_ticks,
+                               ratio_physics_vs_baseline=sps / base, closed_loop_first_call_s=first,
+                               substeps=task.physics_substeps, control_dt=task.control_dt)
+                    if B in engine:
+                        row.update(ratio_closed_loop_vs_engine_rollout=tps / engine[B][0],
+                                   ratio_closed_loop_vs_engine_threads=tps / engine[B][1],
+                                   ratio_physics_vs_engine_rollout=sps / (engine[B][0] * task.physics_substeps))
+                    if pipe and plain:
+                        row["ratio_pipelined_vs_plain"] = tps / plain
+                    plain = tps if not pipe else plain
+                    out["results"].append(row)
+                    print(json.dumps(row), file=sys.stderr, flush=True)   # progress (survives a time limit)
             be.close()
     out["load_avg_end"] = os.getloadavg()
     print(json.dumps(out, indent=1))

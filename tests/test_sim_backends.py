@@ -19,19 +19,19 @@ B = 3
 TASK = FreeSpaceTask("tool", floor=True, tracked_joints=robots.TOOL_JOINTS[:3], robot_kwargs=dict(pos=(0.0, 0.0, 0.03)))
 
 
-def _physics():
-    phys = TASK.sample_physics(jax.random.PRNGKey(0), B)
+def _physics(n=B):
+    phys = TASK.sample_physics(jax.random.PRNGKey(0), n)
     m = TASK.build_spec().compile()
-    mass = np.tile(m.body_mass, (B, 1))
+    mass = np.tile(m.body_mass, (n, 1))
     mass[1, m.body("tool").id] *= 2.0               # world 1: carriage twice as heavy
-    push = np.zeros((B, 3))
+    push = np.zeros((n, 3))
     push[2, 0] = 1e9                                # world 2: absurd force -> diverges
     return phys.replace(model={"body_mass": jnp.asarray(mass, jnp.float32)}, extra={"joint_torque": jnp.asarray(push)})
 
 
-def _scripted(backend, duration=0.2):
+def _scripted(backend, duration=0.2, n=B, **kw):
     """Press the finger 1 cm into the floor while sliding 2 cm sideways (a ramped reference)."""
-    phys = _physics()
+    phys = _physics(n)
     start = jnp.array([0.0, 0.0, 0.03])
 
     def executor(es, plan, obs, wrench, t, key):
@@ -41,7 +41,7 @@ def _scripted(backend, duration=0.2):
 
     return ro.rollout(backend, TASK, phys, lambda ps, o, k: (ps, ()), executor, key=jax.random.PRNGKey(2),
                       impedance_params=imp.impedance_params(TASK.robot_info), duration_s=duration, log_every=5,
-                      scan=False)
+                      scan=False, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +108,28 @@ def test_worker_processes_match_threads_bit_for_bit(cpu_result):
     np.testing.assert_array_equal(res.reason, cpu_result.reason)
     for a, b in zip(_flatten(res.log), _flatten(cpu_result.log)):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("parallel", ["thread", "process", "rollout"])
+def test_pipelined_loop_matches_the_plain_loop(parallel):
+    """``pipeline=True`` steps one half of the batch (``start_step``) while it computes the other
+    half's controls: every world's log, final observation and health equal the plain loop's, float
+    for float, with the heavy world in the first half and the diverging one in the second."""
+    be = make_backend("mujoco", TASK, n_threads=2, parallel=parallel)
+    try:
+        plain, piped = (_scripted(be, duration=0.1, n=4, pipeline=p) for p in (False, True))
+        w = be.reset(_physics(4))
+        pending = be.start_step(w, np.zeros((2, len(TASK.robot_info.actuators))), rows=slice(0, 2))
+        with pytest.raises(RuntimeError, match="still in flight"):
+            be.start_step(w, np.zeros((2, len(TASK.robot_info.actuators))), rows=slice(2, 4))
+        pending.wait()
+    finally:
+        be.close()
+    assert int(piped.reason[2]) == REASON_DIVERGED and not np.asarray(piped.failed)[[0, 1, 3]].any()
+    for a, b in zip(_flatten(piped), _flatten(plain)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="even batch"):
+        _scripted(make_backend("mujoco", TASK, n_threads=1), duration=0.02, pipeline=True)
 
 
 def test_worker_module_imports_neither_jax_nor_flax():

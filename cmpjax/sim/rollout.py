@@ -131,8 +131,11 @@ def _broadcast(tree, B):
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(_strong(x), (B,) + jnp.shape(x)), tree)
 
 
-def _world_keys(key, i, B):
-    return jax.random.split(jax.random.fold_in(key, i), B)
+def _world_keys(key, i, B, lo=0, n=None):
+    """Keys of worlds ``lo .. lo+n-1`` (default all ``B``) for stream ``i``: rows of the whole
+    batch's split, so a part of the batch draws what those worlds draw in the whole."""
+    keys = jax.random.split(jax.random.fold_in(key, i), B)
+    return keys if n is None or n == B else jax.lax.dynamic_slice_in_dim(keys, lo, n)
 
 
 def log_every_for(task, rate_hz: float) -> int:
@@ -155,7 +158,8 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
             states_batched: bool = False, duration_s: float | None = None, log_every: int = 1,
             scan: bool | None = None, progress: Callable[[int, int], None] | None = None,
             log_qpos: bool = False, event_state0: Pytree = None,
-            camera: cam.CameraParams | None = None, privileged_executor: bool = False) -> RolloutResult:
+            camera: cam.CameraParams | None = None, privileged_executor: bool = False,
+            pipeline: bool = False) -> RolloutResult:
     """Run a closed-loop batch of ``B = physics.qpos0.shape[0]`` worlds.
 
     Args:
@@ -191,6 +195,10 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
       privileged_executor: with a camera, the executor still sees the true state (a scripted
         demonstrator, as the human teacher sees the scene) while the policy and the logged
         ``policy_obs`` get the camera's view.
+      pipeline: the Python loop in two halves of the batch, one half's physics beside the other's
+        control (:func:`_rollout_pipelined`; needs a backend with ``start_step``, e.g. ``mujoco``,
+        and an even ``B``). Off by default: on the busy 2-core CPU it was 0.26-1.14x the plain
+        loop (``benchmarks/bench_sim.py --pipeline off,on``; ``benchmarks/README.md``).
 
     Returns:
       RolloutResult.
@@ -214,16 +222,21 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
     hp = dict(impedance=impedance_params, sensing=sensing_params, camera=camera,
               privileged_executor=bool(privileged_executor), key=key, policy_state0=policy_state0,
               executor_state0=executor_state0, event_state0=event_state0, policy_params=policy_params, executor_params=executor_params)
+    scan = backend.is_jax if scan is None else scan
+    if scan and not backend.is_jax:
+        raise ValueError(f"scan=True needs a JAX backend, got {backend.name!r}")
+    can_pipeline = not scan and hasattr(backend, "start_step") and B % 2 == 0
+    if pipeline and not can_pipeline:
+        raise ValueError(f"pipeline=True needs the Python loop (scan=False) on a backend with start_step (mujoco) "
+                         f"and an even batch; got backend {backend.name!r}, scan={scan}, B={B}")
     fns = _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks,
-                     bool(states_batched))
+                     bool(states_batched), B // 2 if pipeline else B)
     worlds = backend.reset(physics)
     physics = jax.tree_util.tree_map(jnp.asarray, physics)
-    if backend.is_jax if scan is None else scan:
-        if not backend.is_jax:
-            raise ValueError(f"scan=True needs a JAX backend, got {backend.name!r}")
+    if scan:
         return _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, log_qpos)
-    return _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, progress,
-                           log_qpos)
+    loop = _rollout_pipelined if pipeline else _rollout_python
+    return loop(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, task.control_dt, progress, log_qpos)
 
 
 _CACHE: dict = {}
@@ -249,25 +262,29 @@ def _cached(cache: dict, key_, task, build):
     return out
 
 
-def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched):
+def _functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched,
+               n=None):
     """Per-world/batch closures for these static inputs, cached (with their jitted forms) so repeated
     rollouts with the same functions do not recompile. Hyperparameters and the parameters of bound
     (:class:`ParamFn`) functions travel in ``hp``. The control tick does not read the policy: it is
     cached without it (:func:`_tick_functions`), so rollouts with other policies but the same
-    executor (GIPD's replay and curriculum rollouts) share its one compile."""
-    key_ = (id(task), policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched)
+    executor (GIPD's replay and curriculum rollouts) share its one compile. ``n`` (default ``B``):
+    the tick and the policy run on ``n`` worlds of the batch at a time, from the world given as
+    their last argument ``lo`` (the pipelined loop's halves)."""
+    n = B if n is None else n
+    key_ = (id(task), policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched, n)
     return _cached(_CACHE, key_, task, lambda: _build_functions(
-        task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched))
+        task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched, n))
 
 
-def _tick_functions(task, executor_fn, executor_bound, controller_fn, B):
-    """``batch_tick`` (one control tick of the batch: sensing, executor, controller, events) and its
-    jitted form, cached by its static inputs."""
-    key_ = (id(task), executor_fn, executor_bound, controller_fn, B)
-    return _cached(_TICK_CACHE, key_, task, lambda: _build_tick(task, executor_fn, executor_bound, controller_fn, B))
+def _tick_functions(task, executor_fn, executor_bound, controller_fn, B, n):
+    """``batch_tick`` (one control tick of ``n`` worlds of the batch of ``B``: sensing, executor,
+    controller, events) and its jitted form, cached by its static inputs."""
+    key_ = (id(task), executor_fn, executor_bound, controller_fn, B, n)
+    return _cached(_TICK_CACHE, key_, task, lambda: _build_tick(task, executor_fn, executor_bound, controller_fn, B, n))
 
 
-def _build_tick(task, executor_fn, executor_bound, controller_fn, B):
+def _build_tick(task, executor_fn, executor_bound, controller_fn, B, n):
     njt = len(task.sensors.tracked_joints)
     A = len(task.robot_infos)
 
@@ -304,23 +321,24 @@ def _build_tick(task, executor_fn, executor_bound, controller_fn, B):
                               camera_state=c_state),
                 tau.reshape(-1), jt, log)
 
-    def batch_tick(carry, obs, plan, t_plan, i, phys, hp):
+    def batch_tick(carry, obs, plan, t_plan, i, phys, hp, lo=0):
         return jax.vmap(world_tick, in_axes=(0, 0, 0, None, 0, 0, None))(
-            carry, obs, plan, t_plan, _world_keys(hp["key"], 2 * i + 1, B), phys, hp)
+            carry, obs, plan, t_plan, _world_keys(hp["key"], 2 * i + 1, B, lo, n), phys, hp)
 
     return dict(batch_tick=batch_tick, tick_jit=jax.jit(batch_tick))
 
 
-def _build_functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched):
+def _build_functions(task, policy_fn, policy_bound, executor_fn, executor_bound, controller_fn, B, ticks, states_batched,
+                     n):
     A = len(task.robot_infos)
-    tick = _tick_functions(task, executor_fn, executor_bound, controller_fn, B)
+    tick = _tick_functions(task, executor_fn, executor_bound, controller_fn, B, n)
 
     def policy(hp, *args):
         return policy_fn(hp["policy_params"], *args) if policy_bound else policy_fn(*args)
 
-    def batch_policy(carry, obs, p, hp):
+    def batch_policy(carry, obs, p, hp, lo=0):
         ps, plan = jax.vmap(lambda *a: policy(hp, *a))(carry.policy_state, jax.vmap(camera_view)(carry.camera_state, obs),
-                                                        _world_keys(hp["key"], 2 * p * ticks, B))
+                                                        _world_keys(hp["key"], 2 * p * ticks, B, lo, n))
         return carry.replace(policy_state=ps), plan
 
     def init_carry(obs, hp):
@@ -347,12 +365,25 @@ def _build_functions(task, policy_fn, policy_bound, executor_fn, executor_bound,
 
 
 def _stack_logs(logs, failed, reason):
-    """List over T of dict (B, ...) -> RolloutLog (B, T, ...).
+    """List over T of dict (B, ...) -> RolloutLog (B, T, ...); or a list over parts of the batch
+    of such lists (with ``failed``/``reason`` one (B_k, T) array per part), joined along B.
 
     Stacked on the host with NumPy: ``jnp.stack`` of thousands of per-tick arrays compiles one
     giant XLA concatenation (minutes on CPU for a 1500-tick episode)."""
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs], axis=1)), *logs)
+    if logs and isinstance(logs[0], list):
+        parts = [jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs], axis=1), *p) for p in logs]
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs)), *parts)
+        failed, reason = np.concatenate(failed), np.concatenate(reason)
+    else:
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs], axis=1)), *logs)
     return RolloutLog(failed=failed, reason=reason, **stacked)
+
+
+def _split_hp(hp):
+    """``(hp_tick, hp_policy)``: each jitted call gets only what it reads, so a policy network's
+    weights are not flattened and checked at every control tick, nor the executor's at every replan."""
+    hp_tick = dict(hp, policy_params=None, policy_state0=None, executor_state0=None, event_state0=None)
+    return hp_tick, dict(hp_tick, policy_params=hp["policy_params"], executor_params=None)
 
 
 def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, progress=None,
@@ -360,10 +391,7 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
     tick_fn, policy = fns["tick_jit"], fns["policy_jit"]
     obs = backend.observe(worlds)
     carry = fns["init_carry"](obs, hp)
-    # Each jitted call gets only what it reads: a policy network's weights are not flattened and
-    # checked at every control tick, nor the executor's at every replan.
-    hp_tick = dict(hp, policy_params=None, policy_state0=None, executor_state0=None, event_state0=None)
-    hp_policy = dict(hp_tick, policy_params=hp["policy_params"], executor_params=None)
+    hp_tick, hp_policy = _split_hp(hp)
     logs, failed, reason = [], [], []
     for p in range(n_policy):
         carry, plan = policy(carry, obs, jnp.asarray(p), hp_policy)
@@ -382,6 +410,63 @@ def _rollout_python(backend, worlds, physics, hp, fns, n_policy, ticks, log_ever
             progress(p + 1, n_policy)
     return fns["finish"](_stack_logs(logs, np.stack(failed, 1), np.stack(reason, 1)), obs, carry,
                          backend.status(worlds))
+
+
+def _rollout_pipelined(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, progress=None,
+                       log_qpos=False):
+    """:func:`_rollout_python` with the batch in two halves whose physics and control overlap.
+
+    Schedule, tick ``i``: the backend steps half 0's tick ``i`` (``backend.start_step``: its worker
+    processes or a helper thread) while this process computes half 1's controls of tick ``i``;
+    then it steps half 1 while this process observes half 0 and computes its controls of tick
+    ``i + 1``. The parent's serial share (observation transfer, policy, executor, controller,
+    logging) hides behind the other half's physics instead of adding to it. Each world computes
+    what it does in :func:`_rollout_python` (its own rows of the batch's random keys; every
+    function vmapped per world), so the results agree to the rounding of the batch size's programs."""
+    tick_fn, policy = fns["tick_jit"], fns["policy_jit"]
+    B = worlds.n_worlds
+    parts = (slice(0, B // 2), slice(B // 2, B))
+    take = lambda tree, s: jax.tree_util.tree_map(lambda x: x[s], tree)
+    carry0 = fns["init_carry"](backend.observe(worlds), hp)
+    carry = [take(carry0, s) for s in parts]
+    obs = [backend.observe(worlds, s) for s in parts]
+    phys = [take(physics, s) for s in parts]
+    los = [jnp.asarray(s.start) for s in parts]
+    hp_tick, hp_policy = _split_hp(hp)
+    plan = [None, None]
+    logs, failed, reason = [[], []], [[], []], [[], []]
+
+    def controls(k, i):   # half k's commands of tick i, from its observation after tick i - 1
+        p, c = divmod(i, ticks)
+        if c == 0:
+            carry[k], plan[k] = policy(carry[k], obs[k], jnp.asarray(p), hp_policy, los[k])
+        carry[k], tau, jt, log = tick_fn(carry[k], obs[k], plan[k], jnp.asarray(c * control_dt, jnp.float32),
+                                         jnp.asarray(i), phys[k], hp_tick, los[k])
+        if c % log_every == 0:
+            logs[k].append(dict(log, qpos=backend.qpos(worlds, parts[k])) if log_qpos else log)
+            st = backend.status(worlds, parts[k])
+            failed[k].append(st.failed)
+            reason[k].append(st.reason)
+        return tau, (jt if jt.shape[-1] else None)
+
+    T = n_policy * ticks
+    pending = backend.start_step(worlds, *controls(0, 0), rows=parts[0])
+    for i in range(T):
+        cmd = controls(1, i)
+        pending.wait()
+        obs[0] = backend.observe(worlds, parts[0])
+        pending = backend.start_step(worlds, *cmd, rows=parts[1])
+        if i + 1 < T:
+            cmd = controls(0, i + 1)
+        pending.wait()
+        obs[1] = backend.observe(worlds, parts[1])
+        if i + 1 < T:
+            pending = backend.start_step(worlds, *cmd, rows=parts[0])
+        if progress is not None and (i + 1) % ticks == 0:
+            progress((i + 1) // ticks, n_policy)
+    log = _stack_logs(logs, [np.stack(f, 1) for f in failed], [np.stack(r, 1) for r in reason])
+    carry = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *carry)
+    return fns["finish"](log, backend.observe(worlds), carry, backend.status(worlds))
 
 
 def _rollout_jax(backend, worlds, physics, hp, fns, n_policy, ticks, log_every, control_dt, log_qpos=False):

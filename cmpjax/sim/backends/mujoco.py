@@ -24,6 +24,10 @@ Parallelism (``parallel=``):
       agree to solver tolerance). A world that MuJoCo reset mid-tick (its time did not advance)
       is flagged as in the other modes. Needs a scene without actuator history or plugin state.
 
+``start_step`` steps a slice of the batch in the background (the worker processes answer a pipe;
+the other modes run on one helper thread) while the caller computes, e.g. the other half's
+controls: ``sim.rollout``'s pipelined loop. Each world's step is the same as ``step_control``'s.
+
 Health: a world whose step made MuJoCo reset it (bad qpos/qvel/qacc: non-finite or > 1e10),
 whose velocity exceeds ``max_qvel`` or whose command is non-finite is marked failed with a reason
 and frozen (state and observation keep their last good values); the others go on.
@@ -138,7 +142,9 @@ class MujocoBackend:
         self._layout, self._width = mw.raw_layout(mw.raw_shapes(self.model, len(idx.body_ids), idx.npair, idx.n_arms))
         self._touched: tuple = ()      # model fields overridden at the last reset (restored next)
         self._generation = 0
-        self._pool = self._md = self._procs = self._roll = None
+        self._pool = self._md = self._procs = self._roll = self._pending = None
+        # start_step's one background thread (the worker processes need none: they answer a pipe)
+        self._async = concurrent.futures.ThreadPoolExecutor(1) if self.parallel != "process" else None
         if self.parallel == "rollout":
             m = self.model
             if mujoco.mj_stateSize(m, _FULLPHYSICS) != 1 + m.nq + m.nv + m.na:
@@ -216,36 +222,58 @@ class MujocoBackend:
           ctrl: (B, A n) robot actuator commands (arm by arm) (torques/forces), held over the substeps.
           joint_torque: optional (B, njoint_tracked) torques on the tracked joints (``qfrc_applied``).
         """
-        full, qfrc = worlds.views["ctrl"], worlds.views["qfrc"]
-        full[:, self.index.arm_act] = np.asarray(ctrl, np.float64)
-        if joint_torque is not None:
-            qfrc[:, self.index.joint_dadr] = np.asarray(joint_torque, np.float64)
-        else:
-            qfrc[...] = 0.0
-        bad = ~(np.all(np.isfinite(full), 1) & np.all(np.isfinite(qfrc), 1)) & ~worlds.failed
-        worlds.failed[bad] = True
-        worlds.reason[bad] = REASON_NAN
+        if self._pending is not None:
+            raise RuntimeError("a step of this mujoco backend is still in flight: wait() for it first")
+        self._write_commands(worlds, ctrl, joint_torque, 0, worlds.n_worlds)
         self._run(worlds, nsteps=self.substeps)
         return worlds
 
-    def observe(self, worlds: CPUWorlds) -> SimObs:
-        """Batched SimObs (B, ...) as JAX arrays (float32 unless x64): a copy of the packed raw
-        buffer goes to the device as ONE array (one transfer per tick instead of one per field; a
+    def start_step(self, worlds: CPUWorlds, ctrl, joint_torque=None, rows: slice = slice(None)) -> "PendingStep":
+        """Start :meth:`step_control` for the worlds ``rows`` (a slice of the batch; ``ctrl`` and
+        ``joint_torque`` have one row per world in it) and return at once; ``.wait()`` on the answer
+        blocks until those worlds are stepped (and raises what their step raised). The worker
+        processes or threads step them while the caller computes something else, e.g. the other
+        half of the batch's controls (``sim.rollout``'s pipelined loop). One step at a time: the
+        next one starts after this one's ``wait``; other rows may be observed meanwhile."""
+        if self._pending is not None:
+            raise RuntimeError("a step of this mujoco backend is still in flight: wait() for it first")
+        lo, hi, _ = rows.indices(worlds.n_worlds)
+        self._write_commands(worlds, ctrl, joint_torque, lo, hi)
+        if self._procs is not None:
+            self._check_generation(worlds)
+            self._procs.send_step(self.substeps, lo, hi)
+            self._pending = PendingStep(self, self._procs.receive)
+        else:
+            future = self._async.submit(self._run, worlds, self.substeps, lo, hi)
+            self._pending = PendingStep(self, future.result)
+        return self._pending
+
+    def observe(self, worlds: CPUWorlds, rows: slice = slice(None)) -> SimObs:
+        """Batched SimObs (B, ...) of the worlds ``rows`` (default all) as JAX arrays (float32 unless
+        x64): a copy of the packed raw buffer goes to the device as ONE array (one transfer per tick instead of one per field; a
         copy, because on CPU JAX may alias host memory that the next step overwrites), made in
         JAX's float type in the same pass (the rounding JAX's own conversion does, half the bytes
         without x64), and is unpacked by static slices inside the jitted ``build_obs``."""
-        flat = np.array(worlds.flat, dtype=jax.dtypes.canonicalize_dtype(np.float64))
+        flat = np.array(worlds.flat[rows], dtype=jax.dtypes.canonicalize_dtype(np.float64))
         return self._build_obs(jax.device_put(flat), worlds.layout)
 
-    def status(self, worlds: CPUWorlds) -> WorldStatus:
-        """Copies: JAX may read a host array after this returns, and the next step overwrites it."""
-        return WorldStatus(failed=jnp.asarray(np.array(worlds.failed)), reason=jnp.asarray(np.array(worlds.reason)))
+    def status(self, worlds: CPUWorlds, rows: slice = slice(None)) -> WorldStatus:
+        """Health of the worlds ``rows`` (default all). Copies: JAX may read a host array after
+        this returns, and the next step overwrites it."""
+        return WorldStatus(failed=jnp.asarray(np.array(worlds.failed[rows])),
+                           reason=jnp.asarray(np.array(worlds.reason[rows])))
 
-    def qpos(self, worlds: CPUWorlds) -> jnp.ndarray:
-        """(B, nq) generalized positions of the whole scene (to render the worlds); a copy."""
-        return jnp.asarray(np.array(worlds.raw["qpos"]))
+    def qpos(self, worlds: CPUWorlds, rows: slice = slice(None)) -> jnp.ndarray:
+        """(B, nq) generalized positions of the whole scene (to render the worlds) of the worlds
+        ``rows`` (default all); a copy."""
+        return jnp.asarray(np.array(worlds.raw["qpos"][rows]))
 
     def close(self):
+        if self._pending is not None:
+            self._pending.wait()
+        if self._async is not None:
+            self._async.shutdown()
+            self._async = None
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
@@ -257,18 +285,36 @@ class MujocoBackend:
             self._roll = None
 
     # -------------------------------------------------------------------------------------------
-    def _run(self, worlds: CPUWorlds, nsteps: int):
+    def _write_commands(self, worlds: CPUWorlds, ctrl, joint_torque, lo: int, hi: int):
+        """This tick's commands of worlds ``lo .. hi-1``; a world with a non-finite one fails (NaN)."""
+        full, qfrc = worlds.views["ctrl"][lo:hi], worlds.views["qfrc"][lo:hi]
+        full[:, self.index.arm_act] = np.asarray(ctrl, np.float64)
+        if joint_torque is not None:
+            qfrc[:, self.index.joint_dadr] = np.asarray(joint_torque, np.float64)
+        else:
+            qfrc[...] = 0.0
+        failed, reason = worlds.failed[lo:hi], worlds.reason[lo:hi]
+        bad = ~(np.all(np.isfinite(full), 1) & np.all(np.isfinite(qfrc), 1)) & ~failed
+        failed[bad] = True
+        reason[bad] = REASON_NAN
+
+    def _check_generation(self, worlds: CPUWorlds):
+        if worlds.generation != self._generation:
+            raise ValueError("these worlds come from an earlier reset: a parallel='process' mujoco "
+                             "backend steps only the worlds of its latest reset")
+
+    def _run(self, worlds: CPUWorlds, nsteps: int, lo: int = 0, hi: int | None = None):
+        """Step (``nsteps`` > 0) or just observe (0) the live worlds ``lo .. hi-1``, and wait."""
+        hi = worlds.n_worlds if hi is None else hi
         if self._procs is not None:
-            if worlds.generation != self._generation:
-                raise ValueError("these worlds come from an earlier reset: a parallel='process' mujoco "
-                                 "backend steps only the worlds of its latest reset")
-            self._procs.step(nsteps)
+            self._check_generation(worlds)
+            self._procs.send_step(nsteps, lo, hi)
+            self._procs.receive()
             return
         if self.parallel == "rollout":
-            self._run_rollout(worlds, nsteps)
+            self._run_rollout(worlds, nsteps, lo, hi)
             return
-        bounds = _bounds(worlds.n_worlds, self.n_threads)
-        jobs = [(t, lo, hi) for t, (lo, hi) in enumerate(bounds) if hi > lo]
+        jobs = [(t, lo + a, lo + b) for t, (a, b) in enumerate(_bounds(hi - lo, self.n_threads)) if b > a]
         run = lambda job: mw.step_worlds(*self._md[job[0]], worlds.views, worlds.raw, job[1], job[2],
                                          nsteps, self._loop)
         if self._pool is None or len(jobs) == 1:
@@ -277,15 +323,16 @@ class MujocoBackend:
         else:
             list(self._pool.map(run, jobs))
 
-    def _run_rollout(self, worlds: CPUWorlds, nsteps: int):
-        """``parallel="rollout"``: the live worlds' substeps in one ``mujoco.rollout`` call, health
-        checks on the final states (vectorized), then the observation pass on the good ones."""
+    def _run_rollout(self, worlds: CPUWorlds, nsteps: int, lo: int, hi: int):
+        """``parallel="rollout"``: the live worlds' (of ``lo .. hi-1``) substeps in one
+        ``mujoco.rollout`` call, health checks on the final states (vectorized), then the
+        observation pass on the good ones."""
         if self._roll is None:
             raise RuntimeError("this mujoco backend is closed")
         views, raw = worlds.views, worlds.raw
         failed, reason = views["failed"], views["reason"]
         models = worlds.models if worlds.models is not None else self._rmodel
-        live = np.flatnonzero(~failed)
+        live = lo + np.flatnonzero(~failed[lo:hi])
         if live.size == 0:
             return
         m = self.model
@@ -325,6 +372,22 @@ class MujocoBackend:
                 run(c)
         else:
             list(self._pool.map(run, range(len(chunks))))
+
+
+class PendingStep:
+    """A step started by :meth:`MujocoBackend.start_step`; ``wait()`` blocks until it is done."""
+
+    def __init__(self, backend: MujocoBackend, finish):
+        self._backend, self._finish = backend, finish
+
+    def wait(self):
+        if self._finish is None:
+            return
+        finish, self._finish = self._finish, None
+        try:
+            finish()
+        finally:
+            self._backend._pending = None
 
 
 def _bounds(B: int, n: int) -> list:
@@ -377,15 +440,23 @@ class _WorkerProcesses:
             os.unlink(path)        # the mappings stay valid; nothing is left on disk
         return views
 
-    def step(self, nsteps: int):
-        self._call([("step", nsteps)] * len(self._conns))
+    def send_step(self, nsteps: int, lo: int, hi: int):
+        """Every worker steps its share of worlds ``lo .. hi-1``; :meth:`receive` waits for them."""
+        self._send([("step", nsteps, lo, hi)] * len(self._conns))
 
     def _call(self, msgs: list):
+        self._send(msgs)
+        self.receive()
+
+    def _send(self, msgs: list):
         for k, (conn, msg) in enumerate(zip(self._conns, msgs)):
             try:
                 conn.send(msg)
             except (BrokenPipeError, OSError) as e:
                 raise RuntimeError(self._dead(k)) from e
+
+    def receive(self):
+        """Every worker's answer to the last message; raises the errors they report."""
         errors = []
         for k, conn in enumerate(self._conns):
             try:

@@ -209,7 +209,8 @@ def worker_main(fd: int):
       ``("init", model_bytes, loop_index)``: first message, the pickled ``MjModel`` and ``LoopIndex``;
       ``("attach", path, B, spec, layout, lo, hi, restore, uniform)``: map the batch buffer file,
           own worlds ``lo .. hi-1``, reset model fields ``restore`` and apply ``uniform``;
-      ``("step", nsteps)``: ``step_worlds`` on its slice;  ``("close",)``: exit (no answer).
+      ``("step", nsteps, lo, hi)``: ``step_worlds`` on its slice's part in ``lo .. hi-1``;
+      ``("close",)``: exit (no answer).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle; it closes us
     conn = multiprocessing.connection.Connection(fd)
@@ -235,7 +236,9 @@ def worker_main(fd: int):
                 raw = raw_views(views["flat"], layout)
                 set_model_fields(m, nominal, restore, uniform)
             elif msg[0] == "step":
-                step_worlds(m, d, views, raw, lo, hi, msg[1], li)
+                a, b = max(lo, msg[2]), min(hi, msg[3])
+                if b > a:
+                    step_worlds(m, d, views, raw, a, b, msg[1], li)
             else:
                 raise ValueError(f"unknown message {msg[0]!r}")
             conn.send(("ok",))
