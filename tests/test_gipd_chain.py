@@ -232,3 +232,25 @@ def test_rest_start_trains_the_first_window_from_rest(dataset):
     label = gip.unvectorize(dataset.X0, dataset.boundary)
     end = np.linalg.norm(np.asarray(gip.unvectorize(X_on, b_on).p - label.p)[first, -1], axis=-1)
     assert np.all(end < 2e-3)
+
+
+def test_the_experiment_config_gives_chart_noise_to_gipd_and_not_to_dp():
+    """GIPD's training boundaries get chart-only noise by default (K_b, n_b; position and rotation
+    untouched); DP trains on the unperturbed boundaries unless ``dp.boundary_noise_prob`` says so;
+    a share outside [0, 1] is refused by name."""
+    from cmpjax.harness import config as hconfig
+    from cmpjax.harness.config import ConfigError
+    from cmpjax.methods.gipd.config import GIPDConfig
+    from cmpjax.methods.gipd.methods import DP, GIPD
+
+    def built(cfg):
+        ctx = SimpleNamespace(cfg=cfg, task=SimpleNamespace(policy_dt=0.1))
+        return GIPD._policy_config(ctx, 19, None), DP._policy_config(ctx, 19, None)
+
+    g, d = built(GIPDConfig())
+    assert g.boundary_noise_prob == 0.5 and g.boundary_noise[:2] == (0.0, 0.0) and min(g.boundary_noise[2:]) > 0
+    assert d.boundary_noise_prob == 0.0 and d.head == "trajectory"
+    _, d = built(hconfig.updated(GIPDConfig(), {"dp.boundary_noise_prob": 0.25}))
+    assert d.boundary_noise_prob == 0.25
+    with pytest.raises(ConfigError, match="dp.boundary_noise_prob"):
+        hconfig.updated(GIPDConfig(), {"dp.boundary_noise_prob": 1.5})

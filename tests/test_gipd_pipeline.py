@@ -63,7 +63,8 @@ def test_every_registered_method_trains_and_evaluates(run_dir):
 
 def test_results_unchanged_by_the_harness_move(run_dir):
     """The same tiny run as recorded in tests/data/gipd_tiny_golden.json (first before the
-    experiment harness, commit e7503e5; regenerated after issue 29's method changes) and now: the same trained weights
+    experiment harness, commit e7503e5; regenerated after issue 29's method changes and for GIPD's
+    chart-only boundary noise) and now: the same trained weights
     and the same per-trial outcomes and trajectories. Bit-identical only on the same CPU model (XLA
     compiles for the host's instruction set): on another machine the weights agree to about 1e-8
     and closed-loop rollouts amplify that, one trajectory sum by 1.4e-4 (2026-12-22), hence rtol 1e-3

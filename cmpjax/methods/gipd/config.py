@@ -55,8 +55,10 @@ class PolicyConfig:
     clip_stiffness: bool = False  # clip commanded stiffness into its labels' range (GIPD) / [k_low, k_high] (ACP)
     execute_steps: Optional[int] = None   # policy steps of each plan run before the next, every method; None: horizon // 2 (DP: 8 of 16)
     cond_boundary: bool = True    # GIPD and DP see their plan's boundary against the measured TCP (chain feedback)
-    boundary_noise: tuple[float, ...] = (0.005, 0.05, 0.5, 0.35)   # training-boundary perturbation std: m, rad, log K, rad
-    boundary_noise_prob: float = 0.0   # share of training windows with a perturbed boundary (0: none; see policy.py)
+    # GIPD's training boundaries: this share gets its chart perturbed (std: m, rad, log K, rad; the
+    # default moves only K_b and n_b, so the chart is no clock), the target refitted (policy.py)
+    boundary_noise: tuple[float, ...] = (0.0, 0.0, 0.5, 0.35)
+    boundary_noise_prob: float = 0.5   # GIPD only; DP's share is dp.boundary_noise_prob
     loss_weights: Literal["balanced", "unit"] = "balanced"   # eq. 16: each term over its label scale, or all 1
     # GIPD's position targets of a curriculum rollout: the replayed demonstration's ("commanded"), or
     # the executed TCP orthogonal to the labelled n with the commanded component along n ("executed":
@@ -131,6 +133,7 @@ class DPConfig:
     # network target: Diffusion Policy's is epsilon; at this preset's 1500 training steps the clean
     # sample did better on validation worlds (docs/results/gipd_fidelity.md)
     prediction: Literal["epsilon", "sample"] = "sample"
+    boundary_noise_prob: float = 0.0   # DP's share of perturbed training boundaries (policy.boundary_noise's std)
 
 
 @dataclass(frozen=True)
@@ -225,8 +228,9 @@ class GIPDConfig:
         if len(self.policy.boundary_noise) != 4 or min(self.policy.boundary_noise) < 0:
             raise ConfigError(f"policy.boundary_noise must be 4 standard deviations >= 0 (m, rad, log-stiffness, rad), "
                               f"got {list(self.policy.boundary_noise)}")
-        if not 0.0 <= self.policy.boundary_noise_prob <= 1.0:
-            raise ConfigError(f"policy.boundary_noise_prob is a share in [0, 1], got {self.policy.boundary_noise_prob}")
+        for name, share in (("policy", self.policy.boundary_noise_prob), ("dp", self.dp.boundary_noise_prob)):
+            if not 0.0 <= share <= 1.0:
+                raise ConfigError(f"{name}.boundary_noise_prob is a share in [0, 1], got {share}")
         if self.policy.ddim_steps > self.policy.diffusion_steps:
             raise ConfigError(f"policy.ddim_steps ({self.policy.ddim_steps}) must be <= policy.diffusion_steps "
                               f"({self.policy.diffusion_steps})")

@@ -135,7 +135,9 @@ class DiffusionMethod:
                                     sample_steps=p.ddim_steps, down_dims=tuple(p.down_dims),
                                     obs_embed_dim=p.obs_embed, cond_rates=p.cond_rates, k_ref=p.k_ref,
                                     cond_boundary=p.cond_boundary, boundary_noise=tuple(p.boundary_noise),
-                                    boundary_noise_prob=p.boundary_noise_prob, chain_rates=p.chain_rates,
+                                    boundary_noise_prob=(p.boundary_noise_prob if self.head == "gip"
+                                                         else ctx.cfg.dp.boundary_noise_prob),
+                                    chain_rates=p.chain_rates,
                                     prediction="sample" if self.head == "gip" else ctx.cfg.dp.prediction,
                                     rest_start=p.rest_start)
 

@@ -28,12 +28,15 @@ the decoder exact at the boundary (C1 pose joins, C0 stiffness and direction):
 2. the boundary's stiffness and direction rates are those the chain passes (``chain_rates``:
    ``"pose"`` zeroes them in training too), so they are never out of distribution.
 
-An option, off by default: ``boundary_noise_prob > 0`` perturbs that share of the training
-boundaries (``boundary_noise`` standard deviations of position, rotation, log-stiffness and
-direction) and refits the target from there (:func:`gip.fit`), to teach the network to steer a
-drifted chain back. Measured on BoxFlip it breaks the closed loop (docs/results/gipd_fidelity.md):
-the TCP is not perturbed with the boundary, so the network learns that a reference ahead of the
-TCP is an error to remove, and the compliance offset that makes the contact force is exactly that.
+Training boundaries can be perturbed (``boundary_noise_prob`` of them, by ``boundary_noise``
+standard deviations of position, rotation, log-stiffness and direction; off in this dataclass) with
+the target refitted from there (:func:`gip.fit`). GIPD's experiment config perturbs the chart only
+(``K_b, n_b``; half of the windows): the labelled ``K_b, n_b`` of the training boundaries are a
+function of the demonstration's time, so a network trained on them alone reads them as a clock, and
+at inference the chain's chart turns on that schedule whether the object moves or not (measured
+by counterfactual, docs/results/gipd_fidelity.md). Perturbing the position too breaks the closed
+loop: the TCP is not perturbed with it, so the network learns that a reference ahead of the TCP is
+an error to remove, and the compliance offset that makes the contact force is exactly that.
 
 Fixing the charts per episode (eq. 10's reference ``K0``) was the alternative; it needs the chart
 centre apart from the boundary value throughout the decoder, and the conditioning above gives the
