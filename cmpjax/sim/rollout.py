@@ -197,8 +197,8 @@ def rollout(backend: Backend, task, physics: PhysicsParams, policy_fn: Callable,
         ``policy_obs`` get the camera's view.
       pipeline: the Python loop in two halves of the batch, one half's physics beside the other's
         control (:func:`_rollout_pipelined`; needs a backend with ``start_step``, e.g. ``mujoco``,
-        and an even ``B``). Off by default: on 2 cores it is slower than the plain loop
-        (``benchmarks/bench_sim.py --pipeline off,on``; ``benchmarks/README.md``).
+        and an even ``B``). Off by default; ``benchmarks/bench_sim.py --pipeline off,on`` measures
+        whether it pays on a machine (``benchmarks/README.md``).
 
     Returns:
       RolloutResult.
