@@ -159,7 +159,8 @@ def test_checkpoint_diagnostic_reproduces_the_evaluation(run_dir):
 def test_validation_worlds_reproduce_the_checkpoint_selection(run_dir):
     """benchmarks/validate_gipd_policies.py: the saved GIPD policy on the nominal validation worlds
     scores what its checkpoint selection recorded (same worlds, same rollout noise), and the
-    challenging condition's validation worlds run too (their own key, never the evaluation's)."""
+    challenging condition's validation worlds run too (their own key, never the evaluation's), the
+    same worlds that choose_gipd_executor.py --condition challenging runs."""
     mod = load_script("benchmarks", "validate_gipd_policies")
     out = mod.main([str(run_dir), "--n", "2"])
     m = json.loads((run_dir / "metrics.json").read_text())
@@ -169,6 +170,15 @@ def test_validation_worlds_reproduce_the_checkpoint_selection(run_dir):
     assert out["totals"]["gipd_nominal"] == f"{m['select']['gipd']['best']}/2"
     with pytest.raises(SystemExit, match="no trained"):
         mod.main([str(run_dir), "--methods", "nope"])
+    # choose_gipd_executor.py --condition challenging: the same heavy validation worlds and noise
+    from cmpjax.harness import config as hconfig
+    from cmpjax.methods.gipd import pipeline
+    from cmpjax.methods.gipd.config import GIPDConfig
+    ctx = pipeline.Context(hconfig.load_saved(GIPDConfig, run_dir / "config.yaml"), str(run_dir), lambda m: None)
+    rho = float(ctx.exec_params.rho_max)
+    ch = load_script("benchmarks", "choose_gipd_executor").main(
+        [str(run_dir), "--key", "rho_max", "--values", repr(rho), "--n", "2", "--condition", "challenging"])
+    assert ch["condition"] == "heavy" and ch["candidates"][0]["outcomes"] == row["gipd_heavy"]["outcomes"]
 
 
 def test_resume_reuses_stages(run_dir, capsys):
